@@ -1,0 +1,1 @@
+"""The driving models the server hosts (training imports them to train)."""

@@ -1,0 +1,93 @@
+"""The contract between the models, the trainer and the server.
+
+A model takes a window of C frames and returns one of three outputs (``ModelMetadata.output``):
+``controls`` (B, 2) steering (+ left) and throttle (negative = brake); ``waypoints`` (B, P, 2) and
+``bezier`` (B, n+1, 2) in the ego frame (x forward, y left, metres). Everything a consumer needs to
+interpret the output (order, horizon, sample count, context length, normalisation) lives in the
+metadata, saved in the checkpoint beside the weights.
+
+Models split into a per-frame encoder and a head so the server can cache each frame's features
+and push one new image through the 2D CNN per frame, not C.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+
+CHECKPOINT_FORMAT = 1
+
+
+class ModelMetadata(BaseModel):
+    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+
+    architecture: Literal["pilotnet", "cnn_lstm", "waypoint", "bezier"]
+    use_3d: bool = False
+    output: Literal["controls", "waypoints", "bezier"]
+    model_id: str = ""
+    version: str = "0"
+    context_length: int = Field(default=5, ge=1)
+    image_height: int = 66
+    image_width: int = 200
+    bezier_order: int | None = 7
+    num_waypoints: int = 60
+    horizon_s: float = 1.4
+    mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    std: tuple[float, float, float] = (0.25, 0.25, 0.25)
+    hidden_size: int = 100
+    extra: dict[str, float | int | str | bool] = Field(default_factory=dict)
+    training: dict[str, float | int | str] = Field(default_factory=dict, description="recipe and provenance")
+
+
+class DrivingModel(nn.Module):
+    """Base class: subclasses implement ``encode_frames`` and ``head``."""
+
+    def __init__(self, metadata: ModelMetadata):
+        super().__init__()
+        self.metadata = metadata
+        self.register_buffer("input_mean", torch.tensor(metadata.mean).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("input_std", torch.tensor(metadata.std).view(1, 1, 3, 1, 1), persistent=False)
+
+    def normalise(self, frames_uint8: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W, 3) uint8 RGB → (B, C, 3, H, W) float32 normalised."""
+        x = frames_uint8.permute(0, 1, 4, 2, 3).to(torch.float32).div_(255.0)
+        return (x - self.input_mean) / self.input_std
+
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) normalised → (N, F) per-frame features (the cacheable part)."""
+        raise NotImplementedError
+
+    def head(self, features: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """(B, C, F) features and the (B, C, 3, H, W) window (for the 3D conv) → output."""
+        raise NotImplementedError
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """(B, C, 3, H, W) normalised window → output."""
+        b, c = frames.shape[:2]
+        feats = self.encode_frames(frames.flatten(0, 1)).view(b, c, -1)
+        return self.head(feats, frames)
+
+
+def save_checkpoint(path: str | Path, model: DrivingModel, **state: object) -> None:
+    """Weights + metadata (+ optimizer/epoch state for resume) in one torch file."""
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "metadata": model.metadata.model_dump_json(),
+        "state_dict": model.state_dict(),
+        **state,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+
+
+def read_metadata(path: str | Path) -> ModelMetadata:
+    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    return ModelMetadata.model_validate(json.loads(payload["metadata"]))

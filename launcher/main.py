@@ -1,0 +1,83 @@
+"""``deepracing`` entry point.
+
+Each role owns its subcommands in a ``cli`` module exposing ``register(subparsers)``; a subcommand
+sets ``func`` (returning an exit code). Modules are imported lazily, so ``deepracing agent`` never
+imports torch. A user mistake raises ``protocol.errors.UsageError`` and prints one line, not a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from protocol.errors import UsageError
+
+# subcommand → module that registers it. Only modules that exist are offered.
+COMMANDS: dict[str, str] = {
+    "demo": "launcher.demo",
+    "sim": "simulator.cli",
+    "agent": "capture_agent.cli",
+    "record": "capture_agent.cli",
+    "replay": "capture_agent.cli",
+    "latency": "capture_agent.cli",
+    "server": "inference_server.cli",
+    "controller": "controller.cli",
+    "collect": "training.cli",
+    "label": "training.cli",
+    "train": "training.cli",
+    "export": "training.cli",
+    "evaluate-openloop": "evaluation.cli",
+    "evaluate-closedloop": "evaluation.cli",
+    "telemetry": "protocol.f1.cli",
+}
+
+
+def _available_modules() -> list[str]:
+    seen: list[str] = []
+    for module in COMMANDS.values():
+        if module not in seen and importlib.util.find_spec(module.rsplit(".", 1)[0]) is not None:
+            try:
+                if importlib.util.find_spec(module) is not None:
+                    seen.append(module)
+            except ModuleNotFoundError:
+                continue
+    return seen
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="deepracing", description="Vision-based autonomous racing for the F1 games (AdmiralNet)."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules = [only] if only else _available_modules()
+    for module in modules:
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    first = next((a for a in argv if not a.startswith("-")), None)
+    only = COMMANDS.get(first) if first else None
+    if only is not None and importlib.util.find_spec(only) is None:
+        only = None
+    parser = build_parser(only)
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"deepracing {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"deepracing {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
