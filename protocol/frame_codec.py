@@ -49,7 +49,7 @@ def encode_frame(meta: FrameMeta, image: bytes | bytearray | memoryview | np.nda
     """Header + pixels in one buffer. A numpy image must match the meta's shape."""
     if isinstance(image, np.ndarray):
         expected = (meta.height, meta.width, meta.channels)
-        if meta.encoding == "raw" and image.shape[:2] + (image.shape[2] if image.ndim == 3 else 1,) != expected:
+        if meta.encoding == "raw" and (*image.shape[:2], image.shape[2] if image.ndim == 3 else 1) != expected:
             raise ValueError(f"image shape {image.shape} does not match meta {expected}")
         image = np.ascontiguousarray(image, dtype=np.uint8).data
     car = meta.car_id.encode()

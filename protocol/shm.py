@@ -9,6 +9,7 @@ Timestamps are ``time.monotonic_ns()``, which on one host is the same clock in e
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
@@ -140,10 +141,8 @@ class ScreenBuffer:
         self._pixels = None  # type: ignore[assignment]
         self._shm.close()
         if self._owner:
-            try:
+            with contextlib.suppress(FileNotFoundError):
                 self._shm.unlink()
-            except FileNotFoundError:
-                pass
 
     def __enter__(self) -> ScreenBuffer:
         return self
@@ -202,10 +201,8 @@ class VirtualJoystick:
         self._s = None  # type: ignore[assignment]
         self._shm.close()
         if self._owner:
-            try:
+            with contextlib.suppress(FileNotFoundError):
                 self._shm.unlink()
-            except FileNotFoundError:
-                pass
 
     def __enter__(self) -> VirtualJoystick:
         return self
