@@ -118,12 +118,14 @@ class ScreenBuffer:
     def frame_counter(self) -> int:
         return int(self._header["frame_counter"])
 
-    def read(self, out: np.ndarray | None = None, retries: int = 1000) -> ScreenFrame | None:
+    def read(self, out: np.ndarray | None = None, timeout_s: float = 0.5) -> ScreenFrame | None:
         """A consistent copy of the latest frame, or None before the first frame."""
         h = self._header
-        for _ in range(retries):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
             s0 = int(h["seq"])
             if s0 & 1:
+                time.sleep(0)  # let the writer finish
                 continue
             counter = int(h["frame_counter"])
             if counter == 0:
@@ -134,6 +136,7 @@ class ScreenBuffer:
             np.copyto(out, self._pixels)
             if int(h["seq"]) == s0:
                 return ScreenFrame(out, counter, ts, st)
+            time.sleep(0)
         raise TimeoutError("screen buffer kept changing while being read")
 
     def close(self) -> None:
@@ -184,11 +187,13 @@ class VirtualJoystick:
         s["write_time_ns"] = time.monotonic_ns()
         s["seq"] = seq + 2
 
-    def read(self, retries: int = 1000) -> JoystickState:
+    def read(self, timeout_s: float = 0.5) -> JoystickState:
         s = self._s
-        for _ in range(retries):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
             s0 = int(s["seq"])
             if s0 & 1:
+                time.sleep(0)
                 continue
             state = JoystickState(
                 float(s["steer"]), float(s["throttle"]), float(s["brake"]), int(s["sequence"]), int(s["write_time_ns"])

@@ -1,0 +1,59 @@
+import subprocess
+import sys
+import threading
+import uuid
+
+import numpy as np
+import pytest
+
+from protocol.shm import ScreenBuffer, VirtualJoystick
+
+
+def test_screen_reader_sees_consistent_frames_while_writer_runs():
+    name = uuid.uuid4().hex[:12]
+    with ScreenBuffer(name, 64, 32, create=True) as writer, ScreenBuffer(name) as reader:
+        assert reader.read() is None
+        stop = threading.Event()
+
+        def write() -> None:
+            for i in range(1, 2000):
+                if stop.is_set():
+                    break
+                writer.write(np.full((32, 64, 3), i % 251, np.uint8), sim_time=i / 60)
+
+        t = threading.Thread(target=write)
+        t.start()
+        seen = 0
+        try:
+            for _ in range(2000):
+                f = reader.read()
+                if f is not None:
+                    # every pixel of a frame comes from the same write
+                    assert f.image.min() == f.image.max()
+                    seen += 1
+        finally:
+            stop.set()
+            t.join(timeout=10)
+        assert seen > 0
+        assert reader.frame_counter >= 1
+
+
+def test_joystick_crosses_processes():
+    name = uuid.uuid4().hex[:12]
+    with VirtualJoystick(name, create=True) as joy:
+        code = (
+            "from protocol.shm import VirtualJoystick;"
+            f"j=VirtualJoystick({name!r}); j.write(0.25, 0.75, 0.0, sequence=9); j.close()"
+        )
+        subprocess.run([sys.executable, "-c", code], check=True, timeout=30)
+        s = joy.read()
+        assert (s.steer, s.throttle, s.brake, s.sequence) == (0.25, 0.75, 0.0, 9)
+        # the writer clamps out-of-range axes
+        joy.write(3.0, -1.0, 2.0)
+        s = joy.read()
+        assert (s.steer, s.throttle, s.brake) == (1.0, 0.0, 1.0)
+
+
+def test_attaching_to_a_missing_screen_says_what_to_do():
+    with pytest.raises(FileNotFoundError, match="simulator running"):
+        ScreenBuffer("missing-" + uuid.uuid4().hex[:8])
