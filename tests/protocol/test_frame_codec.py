@@ -69,6 +69,8 @@ def test_bad_payloads_name_the_problem(mutate, reason):
 @settings(max_examples=200)
 def test_random_bytes_raise_only_frame_decode_error(data):
     try:
-        decode_frame(data)
-    except FrameDecodeError:
-        pass
+        decoded = decode_frame(data)
+    except FrameDecodeError as exc:
+        assert str(exc)
+    else:
+        assert decoded.meta.width * decoded.meta.height > 0

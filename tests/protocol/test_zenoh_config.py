@@ -15,5 +15,5 @@ def test_settings_produce_a_config_zenoh_accepts():
 
 
 def test_bad_endpoint_is_named():
-    with pytest.raises(ValidationError, match="127.0.0.1:7447"):
+    with pytest.raises(ValidationError, match=r"127\.0\.0\.1:7447"):
         ZenohSettings(connect=["127.0.0.1:7447"])
