@@ -151,6 +151,41 @@ def derivative(P: np.ndarray, t: ParamLike, order: int = 1) -> np.ndarray:
     return _matmul(bernstein_matrix(t, degree(D)), D, _uniform_key(t, degree(D)))
 
 
+def difference_matrix(n: int, order: int = 1) -> np.ndarray:
+    """``(n+1-k) × (n+1)`` matrix ``n!/(n-k)! · Δ^k``: derivative control points = this @ P."""
+    n = _check_degree(n)
+    if order > n:
+        return np.zeros((1, n + 1))
+    return math.perm(n, order) * np.diff(np.eye(n + 1), n=order, axis=0)
+
+
+@lru_cache(maxsize=256)
+def _derivative_matrix_uniform(num: int, n: int, order: int) -> np.ndarray:
+    m = _derivative_matrix(num, n, order)
+    m.flags.writeable = False
+    return m
+
+
+def _derivative_matrix(t: ParamLike, n: int, order: int) -> np.ndarray:
+    if order > n:
+        return np.zeros_like(bernstein_matrix(t, n))
+    return bernstein_matrix(t, n - order) @ difference_matrix(n, order)
+
+
+def derivative_matrix(t: ParamLike, n: int, order: int = 1) -> np.ndarray:
+    """``N × (n+1)`` matrix mapping control points straight to k-th derivative samples (per unit s).
+
+    ``A(t, n-k) · n!/(n-k)! · Δ^k`` folded into one matrix, so a torch loss needs one matmul and the
+    same numbers as :func:`derivative`. Cached for uniform (int) t.
+    """
+    n = _check_degree(n)
+    if order < 0:
+        raise ValueError(f"derivative order must be >= 0, got {order}")
+    if isinstance(t, (int, np.integer)):
+        return _derivative_matrix_uniform(int(t), n, order)
+    return _derivative_matrix(t, n, order)
+
+
 def to_seconds(d_ds: np.ndarray, horizon_s: float | np.ndarray, order: int = 1) -> np.ndarray:
     """Rescale a k-th derivative from per-curve-parameter to per-second: ``d^kY/dt^k = d^kY/ds^k / Δt^k``.
 
@@ -206,6 +241,14 @@ def _fit_matrices(A: np.ndarray, pin_first: bool) -> tuple[np.ndarray, np.ndarra
         return pseudo_inverse(A), None
     M = pseudo_inverse(A[..., 1:])
     return M, M @ A[..., :1]  # (..., n, N), (..., n, 1)
+
+
+def fit_matrices(t: ParamLike, n: int, pin_first: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Both matrices of a fit: ``M`` and, when pinned, ``c = M @ A[:, :1]`` with ``P[1:] = M L - c P0``."""
+    n = _check_degree(n)
+    if isinstance(t, (int, np.integer)):
+        return _fit_matrices_uniform(int(t), n, pin_first)
+    return _fit_matrices(bernstein_matrix(t, n), pin_first)
 
 
 def fit_matrix(t: ParamLike, n: int, pin_first: bool = False) -> np.ndarray:

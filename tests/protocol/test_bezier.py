@@ -276,3 +276,27 @@ def test_float32_stays_float32_and_bad_input_is_rejected():
         bz.fit(np.zeros((10, 2)), 3, t=np.linspace(0, 1, 9))
     with pytest.raises(ValueError):
         bz.evaluate(np.zeros(3), 5)
+
+
+@given(curves(), st.integers(0, 4))
+def test_derivative_matrix_agrees_with_derivative(P, order):
+    n = bz.degree(P)
+    np.testing.assert_allclose(
+        bz.derivative_matrix(21, n, order) @ P, bz.derivative(P, 21, order), atol=1e-9 * (1 + np.abs(P).max())
+    )
+    t = np.random.default_rng(order).uniform(size=7)
+    np.testing.assert_allclose(
+        bz.derivative_matrix(t, n, order) @ P, bz.derivative(P, t, order), atol=1e-9 * (1 + np.abs(P).max())
+    )
+    np.testing.assert_allclose(
+        bz.difference_matrix(n, order) @ P, bz.derivative_control_points(P, order), atol=1e-12 * (1 + np.abs(P).max())
+    )
+
+
+def test_fit_matrices_reconstruct_the_pinned_fit():
+    L = np.random.default_rng(3).normal(size=(30, 2))
+    M, c = bz.fit_matrices(30, 5, pin_first=True)
+    np.testing.assert_allclose(M @ L - c * L[:1], bz.fit(L, 5, pin_first=True)[1:], atol=1e-12)
+    M, c = bz.fit_matrices(np.linspace(0, 1, 30), 5)
+    assert c is None
+    np.testing.assert_allclose(M @ L, bz.fit(L, 5), atol=1e-12)
