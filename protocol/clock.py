@@ -1,0 +1,287 @@
+"""Online clock sync: the game's session time as a linear function of the agent's monotonic clock.
+
+The paper regresses session time against the capture machine's clock with least squares over a
+whole session. Here the same regression runs online over a sliding window, made robust:
+
+* **loss** — a regression does not need every sample; gaps only widen the window in time.
+* **outliers** — late datagrams (scheduling, a busy receiver) sit off the line; each fit rejects
+  residuals beyond ``mad_k`` scaled MADs and refits. Network delay only ever *adds* to the agent
+  receive time, so ``mode="envelope"`` additionally shifts the line onto the least-delayed
+  samples (an upper envelope in session time); ``mode="robust"`` keeps the centred fit.
+* **duplicates** — the game sends several packets per simulation frame with one session time;
+  only the first (least delayed) of each is used.
+* **a new session** — a changed ``session_uid`` resets at once; a jump in session time (restart,
+  pause, flashback) resets once ``confirm`` consecutive samples agree on the new offset, so a
+  single wild sample is rejected instead.
+
+``add`` runs on the telemetry thread and ``estimate`` on the capture thread: the fitted line is
+one immutable tuple swapped atomically, so readers never lock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+_NS = 1_000_000_000
+_MAD_SCALE = 1.4826  # MAD → standard deviation for normal noise
+
+
+@dataclass(frozen=True, slots=True)
+class _Line:
+    ref_ns: int  # agent time origin of x
+    a: float  # session time at ref_ns (s)
+    b: float  # slope (session s per agent s)
+    n: int
+    inliers: int
+
+
+@dataclass(frozen=True)
+class ClockReport:
+    """The current fit: ``session_time ≈ intercept + slope · agent_time_s``."""
+
+    slope: float
+    intercept: float  # session time (s) at agent monotonic time 0
+    r2: float
+    n: int  # samples in the window
+    inliers: int
+    span_s: float  # agent time covered by the window
+    residual_ms: dict[str, float] = field(default_factory=dict)  # |residual| percentiles, all samples
+    inlier_residual_ms: dict[str, float] = field(default_factory=dict)
+    envelope_offset_ms: float = 0.0  # how far the least-delayed samples sit above the centred fit
+    session_uid: int | None = None
+    resets: int = 0
+    rejected: int = 0
+    duplicates: int = 0
+
+    def as_dict(self) -> dict:
+        return {
+            "slope": self.slope,
+            "intercept": self.intercept,
+            "r2": self.r2,
+            "n": self.n,
+            "inliers": self.inliers,
+            "span_s": self.span_s,
+            "residual_ms": self.residual_ms,
+            "inlier_residual_ms": self.inlier_residual_ms,
+            "envelope_offset_ms": self.envelope_offset_ms,
+            "session_uid": self.session_uid,
+            "resets": self.resets,
+            "rejected": self.rejected,
+            "duplicates": self.duplicates,
+        }
+
+
+def _percentiles(values: np.ndarray) -> dict[str, float]:
+    if values.size == 0:
+        return {}
+    a = np.abs(values) * 1e3
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(a.max())}
+
+
+def _lsq(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least squares y = a + b·x on centred data (stable for large offsets)."""
+    mx, my = x.mean(), y.mean()
+    dx = x - mx
+    sxx = float(dx @ dx)
+    b = float(dx @ (y - my)) / sxx if sxx > 0 else 1.0
+    return float(my - b * mx), b
+
+
+def robust_fit(
+    x: np.ndarray, y: np.ndarray, mad_k: float = 4.0, floor_s: float = 50e-6, iterations: int = 3
+) -> tuple[float, float, np.ndarray]:
+    """Least squares with iterative rejection of residuals beyond ``mad_k`` scaled MADs.
+
+    Returns (a, b, inlier mask). ``floor_s`` keeps an almost noiseless series from rejecting
+    everything over sub-µs differences.
+    """
+    mask = np.ones(x.shape, bool)
+    a, b = _lsq(x, y)
+    for _ in range(iterations):
+        r = y - (a + b * x)
+        med = float(np.median(r[mask]))
+        mad = float(np.median(np.abs(r[mask] - med))) * _MAD_SCALE
+        new = np.abs(r - med) <= mad_k * max(mad, floor_s)
+        if new.sum() < 2:
+            break
+        if np.array_equal(new, mask):
+            break
+        mask = new
+        a, b = _lsq(x[mask], y[mask])
+    return a, b, mask
+
+
+class ClockSync:
+    """Online, windowed, robust regression of session time on agent time (see module doc)."""
+
+    def __init__(
+        self,
+        window_s: float = 60.0,
+        max_points: int = 4096,
+        refit_every: int = 16,
+        mad_k: float = 4.0,
+        jump_s: float = 0.5,
+        confirm: int = 3,
+        mode: Literal["robust", "envelope"] = "robust",
+        envelope_quantile: float = 0.9,
+        min_span_s: float = 0.05,
+    ):
+        if mode not in ("robust", "envelope"):
+            raise ValueError(f"mode {mode!r} is not 'robust' or 'envelope'")
+        self.window_s, self.max_points, self.refit_every = window_s, max_points, refit_every
+        self.mad_k, self.jump_s, self.confirm, self.mode = mad_k, jump_s, confirm, mode
+        self.envelope_quantile, self.min_span_s = envelope_quantile, min_span_s
+        self._x = np.zeros(max_points, np.int64)  # agent ns
+        self._y = np.zeros(max_points, np.float64)  # session s
+        self.resets = 0
+        self.rejected = 0
+        self.duplicates = 0
+        self._clear()
+        self.resets = 0
+
+    def _clear(self) -> None:
+        self._count = 0
+        self._head = 0  # next write index
+        self._since_fit = 0
+        self._line: _Line | None = None
+        self._last: tuple[int, float] | None = None
+        self._pending: list[tuple[int, float]] = []
+        self.session_uid: int | None = None
+        self.resets += 1
+
+    def reset(self) -> None:
+        """Forget everything (a new session)."""
+        self._clear()
+
+    # ---- feeding ----
+    def add(self, agent_time_ns: int, session_time_s: float, session_uid: int | None = None) -> bool:
+        """One (receive time, packet session time) pair; returns whether it entered the fit."""
+        if not math.isfinite(session_time_s):
+            self.rejected += 1
+            return False
+        if session_uid is not None and self.session_uid is not None and session_uid != self.session_uid:
+            self._clear()
+        if self.session_uid is None and session_uid is not None:
+            self.session_uid = session_uid
+        if self._last is not None and session_time_s == self._last[1]:
+            self.duplicates += 1  # same game frame, later packet: more delayed, adds nothing
+            return False
+        predicted = self._predict(agent_time_ns)
+        if predicted is not None and abs(session_time_s - predicted) > self.jump_s:
+            return self._maybe_jump(agent_time_ns, session_time_s, session_uid)
+        self._pending.clear()
+        self._append(agent_time_ns, session_time_s)
+        return True
+
+    def _predict(self, agent_time_ns: int) -> float | None:
+        line = self._line
+        if line is not None:
+            return line.a + line.b * (agent_time_ns - line.ref_ns) / _NS
+        if self._last is not None:  # not fitted yet: slope 1 from the last sample
+            return self._last[1] + (agent_time_ns - self._last[0]) / _NS
+        return None
+
+    def _maybe_jump(self, x: int, y: float, uid: int | None) -> bool:
+        # keep only the candidates that agree with the newest one on the new offset
+        newest = y - x / _NS
+        self._pending = [(px, py) for px, py in self._pending if abs((py - px / _NS) - newest) <= self.jump_s]
+        self._pending.append((x, y))
+        if len(self._pending) < self.confirm:
+            self.rejected += 1
+            return False
+        pending = self._pending
+        self._clear()
+        self.session_uid = uid
+        for px, py in pending:
+            self._append(px, py)
+        return True
+
+    def _append(self, x: int, y: float) -> None:
+        self._x[self._head] = x
+        self._y[self._head] = y
+        self._head = (self._head + 1) % self.max_points
+        self._count = min(self._count + 1, self.max_points)
+        self._last = (x, y)
+        self._since_fit += 1
+        line = self._line
+        if self._since_fit >= self.refit_every or line is None or line.n < 8:
+            self._fit()
+
+    def _window(self) -> tuple[np.ndarray, np.ndarray]:
+        n = self._count
+        if n < self.max_points:
+            x, y = self._x[:n], self._y[:n]
+        else:
+            x = np.roll(self._x, -self._head)
+            y = np.roll(self._y, -self._head)
+        keep = x >= x[-1] - int(self.window_s * _NS)
+        return x[keep], y[keep]
+
+    def _fit(self) -> None:
+        self._since_fit = 0
+        x_ns, y = self._window()
+        if x_ns.size < 2 or (x_ns[-1] - x_ns[0]) < self.min_span_s * _NS:
+            if x_ns.size:  # too short to fit a slope: slope 1 through the least-delayed sample
+                ref = int(x_ns[0])
+                offsets = y - (x_ns - ref) / _NS
+                self._line = _Line(ref, float(offsets.max()), 1.0, 1, int(x_ns.size))
+            return
+        ref = int(x_ns[0])
+        x = (x_ns - ref) / _NS
+        a, b, mask = robust_fit(x, y, self.mad_k)
+        if self.mode == "envelope":
+            r = y[mask] - (a + b * x[mask])
+            a += float(np.quantile(r, self.envelope_quantile))
+        self._line = _Line(ref, a, b, int(x.size), int(mask.sum()))
+
+    # ---- reading ----
+    def estimate(self, agent_time_ns: int) -> float | None:
+        """Session time (s) at an agent monotonic time, or None before the first sample."""
+        line = self._line
+        if line is None:
+            return None
+        return line.a + line.b * (agent_time_ns - line.ref_ns) / _NS
+
+    @property
+    def slope(self) -> float | None:
+        line = self._line
+        return None if line is None else line.b
+
+    @property
+    def ready(self) -> bool:
+        """True once a slope has been fitted (not just an offset)."""
+        line = self._line
+        return line is not None and line.n >= 2
+
+    def report(self) -> ClockReport | None:
+        """Fit statistics over the current window (refits now), or None with under two samples."""
+        if self._count < 2:
+            return None
+        x_ns, y = self._window()
+        ref = int(x_ns[0])
+        x = (x_ns - ref) / _NS
+        a, b, mask = robust_fit(x, y, self.mad_k)
+        r = y - (a + b * x)
+        ss_tot = float(((y - y.mean()) ** 2).sum())
+        r2 = 1.0 - float((r[mask] ** 2).sum()) / ss_tot if ss_tot > 0 else 1.0
+        env = float(np.quantile(r[mask], self.envelope_quantile)) if mask.any() else 0.0
+        return ClockReport(
+            slope=b,
+            intercept=a - b * ref / _NS,
+            r2=r2,
+            n=int(x.size),
+            inliers=int(mask.sum()),
+            span_s=float(x[-1]),
+            residual_ms=_percentiles(r),
+            inlier_residual_ms=_percentiles(r[mask]),
+            envelope_offset_ms=env * 1e3,
+            session_uid=self.session_uid,
+            resets=self.resets,
+            rejected=self.rejected,
+            duplicates=self.duplicates,
+        )
