@@ -1,0 +1,127 @@
+"""``deepracing server``: host a model, serve predictions over Zenoh and HTTP.
+
+Imports torch/zenoh/uvicorn only inside ``_run`` so ``deepracing --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    from protocol.zenoh_config import add_zenoh_arguments
+
+    p = subparsers.add_parser(
+        "server",
+        help="inference server: frames over Zenoh → Bézier predictions (+ HTTP API)",
+        description="Hosts a driving model; subscribes deepracing/v1/*/frame, publishes deepracing/v1/<car>/prediction, "
+        "answers deepracing/v1/<car>/predict queries and serves an HTTP API. Settings: defaults < --config FILE "
+        "(TOML/JSON) < env DEEPRACING_SERVER_* < flags.",
+    )
+    p.add_argument("--config", type=Path, help="TOML or JSON file with server settings (a [server] table is fine)")
+    p.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped one)")
+    p.add_argument("--name", help="server name for its liveliness token (default server0)")
+    p.add_argument("--device", help="auto | cpu | cuda | cuda:N (default auto)")
+    p.add_argument(
+        "--accel",
+        choices=["auto", "eager", "jit", "bf16", "onnx"],
+        help="inference path (default auto: fastest path matching eager fp32)",
+    )
+    p.add_argument("--threads", type=int, help="torch intra-op threads (default 0 = min(cores, 4))")
+    p.add_argument("--warmup-iters", type=int)
+    p.add_argument("--max-batch", type=int)
+    p.add_argument("--idle-timeout", type=float, dest="idle_timeout_s")
+    p.add_argument("--max-frame-gap", type=int)
+    p.add_argument("--deadline-ms", type=float)
+    p.add_argument("--resize", action="store_true", default=None, help="resize frames of another size")
+    p.add_argument("--http-host", help="HTTP bind address (default 127.0.0.1)")
+    p.add_argument("--http-port", type=int, help="HTTP port (default 8080; 0 = any free port)")
+    p.add_argument("--no-http", dest="http", action="store_false", default=None, help="no HTTP API")
+    p.add_argument("--token", help="require 'Authorization: Bearer TOKEN' on /v1/* and /metrics")
+    p.add_argument("--max-body-bytes", type=int)
+    p.add_argument("--status-interval", type=float, dest="status_interval_s", help="seconds between status lines")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_zenoh_arguments(p)
+    p.set_defaults(func=_run)
+
+
+_FLAGS = (
+    "checkpoint",
+    "name",
+    "device",
+    "accel",
+    "threads",
+    "warmup_iters",
+    "max_batch",
+    "idle_timeout_s",
+    "max_frame_gap",
+    "deadline_ms",
+    "resize",
+    "http_host",
+    "http_port",
+    "http",
+    "token",
+    "max_body_bytes",
+    "status_interval_s",
+)
+
+
+def settings_from_args(args: argparse.Namespace):
+    from inference_server.config import load_settings
+    from protocol.zenoh_config import settings_from_args as zenoh_from_args
+
+    flags = {k: getattr(args, k, None) for k in _FLAGS}
+    if args.mode != "peer" or args.connect or args.listen or args.multicast_scouting:
+        flags["zenoh"] = zenoh_from_args(args)
+    return load_settings(args.config, **flags)
+
+
+def _run(args: argparse.Namespace) -> int:
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr
+    )
+    settings = settings_from_args(args)
+    from inference_server.service import InferenceService
+
+    print(f"deepracing server: loading {settings.checkpoint or 'the shipped checkpoint'} …", flush=True)
+    service = InferenceService(settings)
+    m, e = service.engine.metadata, service.engine
+    print(
+        f"deepracing server: model {m.model_id or m.architecture} v{m.version} ({m.architecture}"
+        f"{' + 3D conv' if m.use_3d else ''}, output {m.output}, C={m.context_length}) from {service.checkpoint}",
+        flush=True,
+    )
+    print(
+        f"deepracing server: {e.accel} on {e.device}, {e.threads} thread(s); paths tried (ms/frame): "
+        f"{e.describe()['candidates_ms']}; rejected: {e.rejected or 'none'}",
+        flush=True,
+    )
+    if not service.pipeline.publishes_curves:
+        print(
+            "deepracing server: this is an end-to-end (controls) model: no curve to publish on Zenoh; "
+            "use POST /v1/predict",
+            flush=True,
+        )
+
+    def _term(_sig, _frm):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    try:
+        service.start()
+        http = f"http://{settings.http_host}:{service.http.port}" if service.http else "off"
+        print(
+            f"deepracing server: ready (warm-up {service.warmup_ms:.1f} ms/window) — HTTP {http}, "
+            f"Zenoh {settings.zenoh.mode} listen={settings.zenoh.listen or '-'} connect={settings.zenoh.connect or '-'}",
+            flush=True,
+        )
+        service.run_forever(lambda s: print(s, flush=True))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        service.stop()
+    return 0

@@ -1,0 +1,131 @@
+"""Server configuration: defaults < config file (TOML/JSON) < env ``DEEPRACING_SERVER_*`` < command-line flags.
+
+The defaults run the demo on one machine (shipped checkpoint, auto device, HTTP on 127.0.0.1:8080).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from contextvars import ContextVar
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from protocol.errors import UsageError
+from protocol.zenoh_config import ZenohSettings
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+_CONFIG_FILE: ContextVar[Path | None] = ContextVar("deepracing_server_config_file", default=None)
+
+Accel = Literal["auto", "eager", "jit", "bf16", "onnx"]
+
+
+class ServerSettings(BaseSettings):
+    """Everything ``deepracing server`` can be told; env vars are ``DEEPRACING_SERVER_<FIELD>``."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="DEEPRACING_SERVER_", env_nested_delimiter="__", extra="forbid", protected_namespaces=()
+    )
+
+    name: str = Field(default="server0", description="liveliness name: deepracing/v1/alive/server/<name>")
+    checkpoint: Path | None = Field(default=None, description="model checkpoint; None = the shipped one")
+    device: str = Field(default="auto", description="auto | cpu | cuda | cuda:N")
+    accel: Accel = Field(
+        default="auto", description="inference path; auto = the fastest path whose outputs match eager fp32"
+    )
+    threads: int = Field(default=0, ge=0, description="torch intra-op threads; 0 = min(cores, 4)")
+    interop_threads: int = Field(default=1, ge=1)
+    warmup_iters: int = Field(default=5, ge=0)
+    max_batch: int = Field(default=16, ge=1, description="most cars in one head batch")
+    max_cars: int = Field(default=64, ge=1, description="frames of further cars are dropped")
+    idle_timeout_s: float = Field(default=2.0, gt=0, description="a car silent this long loses its session")
+    max_frame_gap: int = Field(default=1, ge=1, description="a frame-id jump above this resets the window")
+    max_time_gap_s: float = Field(default=0.5, gt=0, description="a capture-time jump above this resets the window")
+    resize: bool = Field(default=False, description="resize frames of another size to the model's (else reject)")
+    deadline_ms: float = Field(default=16.7, gt=0, description="capture → prediction published budget")
+    publish_controls: bool = Field(
+        default=False, description="end-to-end (controls) models have no curve; they are served over HTTP only"
+    )
+    status_interval_s: float = Field(default=5.0, ge=0, description="0 = no status line")
+    trajectory_samples: int = Field(default=30, ge=2, le=1000, description="points of the HTTP sampled trajectory")
+    http: bool = True
+    http_host: str = "127.0.0.1"
+    http_port: int = Field(default=8080, ge=0, le=65535, description="0 = any free port")
+    token: str | None = Field(default=None, description="bearer token for /v1/* and /metrics")
+    max_body_bytes: int = Field(default=8 * 1024 * 1024, ge=1024)
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v: str) -> str:
+        if v not in ("auto", "cpu", "cuda") and not (v.startswith("cuda:") and v[5:].isdigit()):
+            raise ValueError(f"device {v!r} is not auto, cpu, cuda or cuda:N")
+        return v
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings, env_settings, _FileSource(settings_cls))
+
+
+class _FileSource(PydanticBaseSettingsSource):
+    """Values from the config file named by ``load_settings(config_file=...)`` (TOML or JSON)."""
+
+    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:  # pragma: no cover - unused
+        return None, field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        path = _CONFIG_FILE.get()
+        return read_config_file(path) if path is not None else {}
+
+
+def read_config_file(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise UsageError(f"config file {path} does not exist")
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise UsageError(
+            f"config file {path} is not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {exc}"
+        ) from exc
+    # a [server] table is accepted so one file can hold several roles' sections
+    return data.get("server", data) if isinstance(data, dict) else {}
+
+
+def load_settings(config_file: str | Path | None = None, **flags: Any) -> ServerSettings:
+    """Merge the sources; ``flags`` holds only the options the user actually gave (None = not given)."""
+    given = {k: v for k, v in flags.items() if v is not None}
+    token = _CONFIG_FILE.set(Path(config_file) if config_file else None)
+    try:
+        return ServerSettings(**given)
+    except ValueError as exc:
+        raise UsageError(f"invalid server configuration: {exc}") from exc
+    finally:
+        _CONFIG_FILE.reset(token)
+
+
+def default_checkpoint() -> Path:
+    """The shipped checkpoint: ``checkpoints/default.pt`` if present, else the only/first ``*.pt`` there.
+
+    Files whose name contains ``bezier`` are preferred (the paper's main predictor).
+    """
+    env = os.environ.get("DEEPRACING_SERVER_CHECKPOINT")
+    if env:
+        return Path(env)
+    if (CHECKPOINT_DIR / "default.pt").is_file():
+        return CHECKPOINT_DIR / "default.pt"
+    found = sorted(CHECKPOINT_DIR.glob("*.pt"), key=lambda p: ("bezier" not in p.name, p.name))
+    if not found:
+        raise UsageError(f"no checkpoint given and none shipped in {CHECKPOINT_DIR}; pass --checkpoint PATH")
+    return found[0]

@@ -1,0 +1,324 @@
+"""The model on its device behind one small interface: preprocess, encode one frame at a time, run the head.
+
+Several execution paths ("accel") compute the same function: eager fp32, ``torch.jit.trace``,
+bf16 autocast (worth it for the 3D-conv models on CPU) and onnxruntime. ``auto`` measures each
+candidate on a dummy window at start-up, drops any whose output strays from eager fp32, and keeps
+the fastest, so the default is the fastest *correct* path on this machine.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from inference_server.models.base import DrivingModel, ModelMetadata
+
+log = logging.getLogger("deepracing.server")
+
+# relative error allowed against eager fp32 (bf16 keeps 8 mantissa bits)
+_TOLERANCE = {"eager": 0.0, "jit": 1e-4, "onnx": 1e-3, "bf16": 5e-2}
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        from protocol.errors import UsageError
+
+        raise UsageError(f"device {device!r} asked for but CUDA is not available here (use --device cpu or auto)")
+    return torch.device(device)
+
+
+def configure_threads(threads: int, interop_threads: int = 1) -> int:
+    """Intra-op threads: ``threads`` or min(cores, 4) — on a 2-core host shared with the agent, 2 at most."""
+    n = threads or max(1, min(os.cpu_count() or 1, 4))
+    torch.set_num_threads(n)
+    with contextlib.suppress(RuntimeError):  # only settable before the first parallel region
+        torch.set_num_interop_threads(interop_threads)
+    return n
+
+
+def _fp32_pool_hook(module: nn.Module, args: tuple) -> tuple:
+    # AvgPool3d has no bf16 CPU kernel: run that one layer in fp32 (autocast re-casts the next conv)
+    return tuple(a.float() if isinstance(a, torch.Tensor) and a.dtype == torch.bfloat16 else a for a in args)
+
+
+@dataclass
+class _Path:
+    name: str
+    encode: Callable[[torch.Tensor], torch.Tensor]
+    head: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    cleanup: list = field(default_factory=list)
+
+
+class _EncodeWrap(nn.Module):
+    def __init__(self, model: DrivingModel):
+        super().__init__()
+        self.m = model
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.m.encode_frames(frames)
+
+
+class _HeadWrap(nn.Module):
+    def __init__(self, model: DrivingModel):
+        super().__init__()
+        self.m = model
+
+    def forward(self, features: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        return self.m.head(features, frames)
+
+
+class Engine:
+    """One loaded model; thread-safe (calls are serialised by ``lock``)."""
+
+    def __init__(
+        self, model: DrivingModel, device: str = "auto", accel: str = "auto", threads: int = 0, interop_threads: int = 1
+    ):
+        self.device = resolve_device(device)
+        self.threads = (
+            configure_threads(threads, interop_threads) if self.device.type == "cpu" else torch.get_num_threads()
+        )
+        self.model = model.to(self.device).eval()
+        self.metadata: ModelMetadata = model.metadata
+        self.context = self.metadata.context_length
+        self.shape = (self.metadata.image_height, self.metadata.image_width, 3)
+        self.lock = threading.RLock()
+        self.requested_accel = accel
+        self.path_timings_ms: dict[str, float] = {}
+        self.rejected: dict[str, str] = {}
+        self._paths: dict[str, _Path] = {"eager": self._eager()}
+        self.path = self._paths["eager"]
+        self.feature_dim = int(self.encode(self.dummy_frames(1)).shape[-1])
+        self._select(accel)
+
+    # ----------------------------------------------------------------- paths
+    def _eager(self) -> _Path:
+        return _Path("eager", self.model.encode_frames, self.model.head)
+
+    def _bf16(self) -> _Path:
+        for m in self.model.modules():
+            if isinstance(m, (nn.AvgPool3d, nn.AdaptiveAvgPool3d)) and not getattr(m, "_dr_fp32_hook", False):
+                m.register_forward_pre_hook(_fp32_pool_hook)
+                m._dr_fp32_hook = True
+        dev = self.device.type
+
+        def encode(x: torch.Tensor) -> torch.Tensor:
+            with torch.autocast(dev, dtype=torch.bfloat16):
+                return self.model.encode_frames(x)
+
+        def head(f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            with torch.autocast(dev, dtype=torch.bfloat16):
+                return self.model.head(f, x).float()
+
+        # bf16 features are cached as they come; the head autocasts anyway
+        return _Path("bf16", encode, head)
+
+    def _jit(self) -> _Path:
+        x = self.dummy_frames(2)
+        f = self.model.encode_frames(x)
+        win = self.dummy_frames(2 * self.context).view(2, self.context, *x.shape[1:])
+        feats = f.new_zeros(2, self.context, f.shape[-1])
+        with warnings_as_log():
+            enc = torch.jit.trace(_EncodeWrap(self.model), (x,), check_trace=False)
+            head = torch.jit.trace(_HeadWrap(self.model), (feats, win), check_trace=False)
+        enc, head = torch.jit.freeze(enc.eval()), torch.jit.freeze(head.eval())
+        return _Path("jit", enc, head)
+
+    def _onnx(self) -> _Path:
+        import onnxruntime as ort
+
+        tmp = tempfile.TemporaryDirectory(prefix="deepracing-onnx-")
+        x = self.dummy_frames(2)
+        f = self.model.encode_frames(x)
+        win = self.dummy_frames(2 * self.context).view(2, self.context, *x.shape[1:])
+        feats = f.new_zeros(2, self.context, f.shape[-1])
+        enc_path, head_path = Path(tmp.name) / "encoder.onnx", Path(tmp.name) / "head.onnx"
+        with warnings_as_log():
+            torch.onnx.export(
+                _EncodeWrap(self.model),
+                (x,),
+                enc_path,
+                input_names=["frames"],
+                output_names=["f"],
+                dynamic_axes={"frames": {0: "n"}, "f": {0: "n"}},
+                dynamo=False,
+            )
+            torch.onnx.export(
+                _HeadWrap(self.model),
+                (feats, win),
+                head_path,
+                input_names=["features", "frames"],
+                output_names=["out"],
+                dynamic_axes={"features": {0: "b"}, "frames": {0: "b"}, "out": {0: "b"}},
+                dynamo=False,
+            )
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = self.threads
+        opts.inter_op_num_threads = 1
+        # spinning workers would keep a core busy between frames on a 2-core host
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        providers = ["CPUExecutionProvider"]
+        enc_s = ort.InferenceSession(str(enc_path), opts, providers=providers)
+        head_s = ort.InferenceSession(str(head_path), opts, providers=providers)
+
+        head_inputs = {i.name for i in head_s.get_inputs()}  # the exporter drops unused inputs (no 3D conv)
+
+        def encode(t: torch.Tensor) -> torch.Tensor:
+            return torch.from_numpy(enc_s.run(None, {"frames": t.numpy()})[0])
+
+        def head(ft: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+            feed = {"features": ft.float().numpy(), "frames": w.numpy()}
+            return torch.from_numpy(head_s.run(None, {k: v for k, v in feed.items() if k in head_inputs})[0])
+
+        return _Path("onnx", encode, head, cleanup=[tmp])
+
+    def _candidates(self, accel: str) -> list[str]:
+        if accel != "auto":
+            return [accel]
+        names = ["eager", "jit"]
+        if self.metadata.use_3d or self.device.type == "cuda":
+            names.append("bf16")
+        if self.device.type == "cpu":
+            names.append("onnx")
+        return names
+
+    def _select(self, accel: str) -> None:
+        """Build, check against eager fp32 and time each candidate; keep the fastest correct one."""
+        with torch.inference_mode():
+            feats_in = torch.randn(2, self.context, self.feature_dim, device=self.device) * 0.1
+            win = self.dummy_frames(2 * self.context).view(2, self.context, 3, *self.shape[:2])
+            ref_f = self.model.encode_frames(win[0])
+            ref = self.model.head(feats_in, win)
+        best: tuple[float, str] | None = None
+        for name in self._candidates(accel):
+            if name == "onnx" and self.device.type != "cpu":
+                self.rejected[name] = "onnxruntime path is CPU only here"
+                continue
+            try:
+                p = self._paths.get(name) or getattr(self, f"_{name}")()
+                with torch.inference_mode():
+                    out = p.head(feats_in, win).float()
+                    f = p.encode(win[0]).float()
+                err = max(_rel_err(out, ref), _rel_err(f, ref_f))
+                if not torch.isfinite(out).all() or err > _TOLERANCE[name]:
+                    self.rejected[name] = f"output differs from eager fp32 by {err:.2e} (limit {_TOLERANCE[name]:.0e})"
+                    continue
+                self._paths[name] = p
+                ms = self._time_path(p)
+                self.path_timings_ms[name] = ms
+                if best is None or ms < best[0]:
+                    best = (ms, name)
+            except Exception as exc:  # a path that cannot be built here is skipped, with the reason kept
+                self.rejected[name] = f"{type(exc).__name__}: {exc}"
+                if accel != "auto":
+                    from protocol.errors import UsageError
+
+                    raise UsageError(f"--accel {name} does not work for this model here: {exc}") from exc
+        self.path = self._paths[best[1]] if best else self._paths["eager"]
+        for name, p in list(self._paths.items()):
+            if p is not self.path and name != "eager":
+                for c in p.cleanup:
+                    c.cleanup()
+                del self._paths[name]
+
+    def _time_path(self, p: _Path, iters: int = 8) -> float:
+        one = self.dummy_frames(1)
+        win = self.dummy_frames(self.context).view(1, self.context, 3, *self.shape[:2])
+        with torch.inference_mode():
+            feats = p.encode(win[0]).view(1, self.context, -1)
+            times = []
+            for i in range(iters + 2):
+                t0 = time.perf_counter()
+                p.encode(one)
+                out = p.head(feats, win)
+                self._sync(out)
+                if i >= 2:
+                    times.append(time.perf_counter() - t0)
+        return float(np.median(times) * 1e3)
+
+    # ----------------------------------------------------------------- calls
+    @property
+    def accel(self) -> str:
+        return self.path.name
+
+    def dummy_frames(self, n: int) -> torch.Tensor:
+        g = torch.Generator().manual_seed(n)
+        img = torch.randint(0, 256, (1, n, *self.shape), dtype=torch.uint8, generator=g)
+        return self.model.normalise(img.to(self.device))[0]
+
+    def _sync(self, t: torch.Tensor) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def preprocess(self, images: np.ndarray) -> torch.Tensor:
+        """(N, H, W, 3) uint8 RGB → (N, 3, H, W) normalised on the device (converted to float once, here)."""
+        t = torch.from_numpy(np.ascontiguousarray(images))
+        if self.device.type == "cuda":
+            t = t.pin_memory().to(self.device, non_blocking=True)
+        return self.model.normalise(t.unsqueeze(0))[0]
+
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        with self.lock, torch.inference_mode():
+            return self.path.encode(frames)
+
+    def head(self, features: torch.Tensor, frames: torch.Tensor) -> np.ndarray:
+        """(B, C, F), (B, C, 3, H, W) → the model's output as float32 numpy on the host."""
+        with self.lock, torch.inference_mode():
+            return self.path.head(features, frames).float().cpu().numpy()
+
+    def predict_window(self, images: np.ndarray) -> np.ndarray:
+        """Request–reply: (B, C, H, W, 3) uint8 windows → outputs, with no cache involved."""
+        b, c = images.shape[:2]
+        x = self.preprocess(images.reshape(b * c, *images.shape[2:]))
+        with self.lock, torch.inference_mode():
+            feats = self.path.encode(x).view(b, c, -1)
+            return self.path.head(feats, x.view(b, c, *x.shape[1:])).float().cpu().numpy()
+
+    def warmup(self, iters: int) -> float:
+        """Run the serving path ``iters`` times (allocators, caches, lazy kernels); returns the last time (ms)."""
+        ms = 0.0
+        win = self.dummy_frames(self.context).view(1, self.context, 3, *self.shape[:2])
+        for _ in range(iters):
+            t0 = time.perf_counter()
+            feats = self.encode(win[0]).view(1, self.context, -1)
+            self.head(feats, win)
+            ms = (time.perf_counter() - t0) * 1e3
+        return ms
+
+    def describe(self) -> dict:
+        return {
+            "device": str(self.device),
+            "accel": self.accel,
+            "threads": self.threads,
+            "candidates_ms": {k: round(v, 3) for k, v in self.path_timings_ms.items()},
+            "rejected": self.rejected,
+        }
+
+
+def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.float().cpu(), b.float().cpu()
+    return float((a - b).abs().max() / (b.abs().max() + 1e-3))
+
+
+@contextlib.contextmanager
+def warnings_as_log():
+    """Tracer/exporter warnings are expected while building a path; log them instead of printing."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    for w in caught[:3]:
+        log.debug("while building an inference path: %s", w.message)

@@ -1,0 +1,119 @@
+"""The server process: model + engine + pipeline, the Zenoh node, the HTTP thread, the status line.
+
+Start-up order matters: load → build and pick the inference path → warm up → subscribe and serve
+→ only then declare the liveliness token (readiness), so a controller never sees a server that
+would answer its first frames seconds late.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+from inference_server.config import ServerSettings, default_checkpoint
+from inference_server.engine import Engine
+from inference_server.metrics import ServerMetrics
+from inference_server.models.base import DrivingModel
+from inference_server.pipeline import Pipeline
+
+log = logging.getLogger("deepracing.server")
+
+
+def load_model(path: Path) -> DrivingModel:
+    from protocol.errors import UsageError
+
+    if not path.is_file():
+        raise UsageError(f"checkpoint {path} does not exist")
+    try:
+        from inference_server.models.registry import load_checkpoint
+    except ImportError as exc:  # the registry is the learning engineer's; say so plainly
+        raise UsageError(f"cannot load checkpoints: inference_server.models.registry is missing ({exc})") from exc
+    try:
+        return load_checkpoint(path, map_location="cpu")
+    except Exception as exc:
+        raise UsageError(f"checkpoint {path} could not be loaded: {exc}") from exc
+
+
+class InferenceService:
+    def __init__(self, settings: ServerSettings, model: DrivingModel | None = None, checkpoint: Path | None = None):
+        self.settings = settings
+        self.checkpoint = checkpoint
+        if model is None:
+            self.checkpoint = checkpoint or settings.checkpoint or default_checkpoint()
+            model = load_model(Path(self.checkpoint))
+        self.metrics = ServerMetrics()
+        t0 = time.perf_counter()
+        self.engine = Engine(model, settings.device, settings.accel, settings.threads, settings.interop_threads)
+        self.build_s = time.perf_counter() - t0
+        self.pipeline = Pipeline(self.engine, settings, self.metrics)
+        self.ready = False
+        self.session = None
+        self.node = None
+        self.http = None
+        self._stop = threading.Event()
+        self._owns_session = False
+
+    def start(self, session=None) -> None:
+        """Warm up, start HTTP and Zenoh, then declare readiness. ``session``: an open zenoh session to reuse."""
+        import zenoh
+
+        from inference_server.zenoh_node import ZenohNode
+
+        self.warmup_ms = self.engine.warmup(self.settings.warmup_iters)
+        if self.settings.http:
+            from inference_server.http_api import BodyLimit, HttpServer, build_app
+
+            app = build_app(self)
+            self.http = HttpServer(
+                BodyLimit(app, self.settings.max_body_bytes), self.settings.http_host, self.settings.http_port
+            )
+            self.http.start()
+        if session is None:
+            session = zenoh.open(zenoh.Config.from_json5(self.settings.zenoh.to_json5()))
+            self._owns_session = True
+        self.session = session
+        self.node = ZenohNode(self.pipeline, session, self.settings.name)
+        self.node.start()
+        self.ready = True
+        self.metrics.ready.set(1)
+        self.node.declare_ready()
+
+    def status_line(self) -> str:
+        r = self.metrics.rolling(max(self.settings.status_interval_s, 1.0))
+        drops = sum(s.get() for s in _samples(self.metrics.frames_dropped))
+        return (
+            f"server {self.settings.name}: {len(self.pipeline.sessions)} car(s), {r['rate_hz']:.1f} pred/s, "
+            f"p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (capture→publish), dropped {int(drops)}, "
+            f"{self.engine.accel} on {self.engine.device}"
+        )
+
+    def run_forever(self, print_fn=print) -> None:
+        interval = self.settings.status_interval_s
+        while not self._stop.wait(interval if interval > 0 else 1.0):
+            if interval > 0:
+                print_fn(self.status_line())
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.ready = False
+        if self.node:
+            self.node.stop()
+        if self.http:
+            self.http.stop()
+        if self._owns_session and self.session is not None:
+            self.session.close()
+        self.session = None
+
+
+class _Value:
+    def __init__(self, v: float):
+        self.v = v
+
+    def get(self) -> float:
+        return self.v
+
+
+def _samples(counter) -> list[_Value]:
+    return [_Value(s.value) for m in counter.collect() for s in m.samples if s.name.endswith("_total")]

@@ -1,0 +1,151 @@
+"""The Zenoh side of the server: frames in (latest-only per car), predictions out, a queryable, liveliness.
+
+The subscriber callback only files the payload under its car (keeping at most C frames per car —
+older ones can never be in the next window — and counting what it drops), so a slow model never
+builds a backlog; one worker thread runs :class:`Pipeline.step` on whatever is pending.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from inference_server.pipeline import Arrival, Pipeline
+from inference_server.window import InputError, decode_window, to_rgb
+from protocol import keys
+from protocol.messages import Prediction
+
+log = logging.getLogger("deepracing.server")
+
+
+class ZenohNode:
+    def __init__(self, pipeline: Pipeline, session, name: str):
+        self.pipeline = pipeline
+        self.session = session
+        self.name = name
+        self.context = pipeline.engine.context
+        self._cond = threading.Condition()
+        self._pending: dict[str, deque[Arrival]] = {}
+        self._publishers: dict[str, object] = {}
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._queries = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deepracing-query")
+        self._token = None
+        self._sub = None
+        self._queryable = None
+        self.errors = 0
+
+    # ------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        self._sub = self.session.declare_subscriber(keys.all_cars(keys.FRAME), self._on_frame)
+        self._queryable = self.session.declare_queryable(keys.predict_query("*"), self._on_query)
+        self._worker = threading.Thread(target=self._run, name="deepracing-serve", daemon=True)
+        self._worker.start()
+
+    def declare_ready(self) -> None:
+        """Readiness = the liveliness token; declared only after warm-up."""
+        self._token = self.session.liveliness().declare_token(keys.alive("server", self.name))
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._worker:
+            self._worker.join(timeout=5)
+        self._queries.shutdown(wait=True, cancel_futures=True)
+        for ent in (self._token, self._sub, self._queryable, *self._publishers.values()):
+            if ent is not None:
+                with contextlib.suppress(Exception):  # the session may already be closing
+                    ent.undeclare()
+        self._publishers.clear()
+
+    # ------------------------------------------------------------ frames
+    def _on_frame(self, sample) -> None:
+        recv = time.monotonic_ns()
+        try:
+            car = keys.check_car_id(keys.car_of(str(sample.key_expr)))
+        except ValueError:
+            self.pipeline.drop("bad_car_id")
+            return
+        payload = sample.payload.to_bytes()
+        with self._cond:
+            q = self._pending.get(car)
+            if q is None:
+                if (
+                    car not in self.pipeline.sessions.sessions
+                    and len(self.pipeline.sessions) + len(self._pending) >= self.pipeline.settings.max_cars
+                ):
+                    self.pipeline.drop("too_many_cars")
+                    return
+                q = self._pending[car] = deque()
+            if len(q) >= self.context:
+                q.popleft()
+                self.pipeline.drop("stale")
+            q.append(Arrival(car, payload, recv))
+            self._cond.notify()
+
+    def _run(self) -> None:
+        last_sweep = time.monotonic()
+        while not self._stop.is_set():
+            with self._cond:
+                if not self._pending:
+                    self._cond.wait(timeout=0.25)
+                pending, self._pending = self._pending, {}
+            arrivals = [a for q in pending.values() for a in q]
+            if arrivals:
+                try:
+                    self.pipeline.step(arrivals, self._publish)
+                except Exception:  # a bug must not take the serving loop down; it is logged and counted
+                    self.errors += 1
+                    self.pipeline.drop("internal_error", len(arrivals))
+                    log.exception("serving step failed")
+            now = time.monotonic()
+            if now - last_sweep > 0.5:
+                last_sweep = now
+                for car in self.pipeline.sessions.expire(now):
+                    pub = self._publishers.pop(car, None)
+                    if pub is not None:
+                        pub.undeclare()
+                    log.info("car %s idle for %.1f s: session closed", car, self.pipeline.settings.idle_timeout_s)
+                self.pipeline.metrics.cars.set(len(self.pipeline.sessions))
+
+    def _publish(self, car: str, pred: Prediction) -> None:
+        pub = self._publishers.get(car)
+        if pub is None:
+            pub = self._publishers[car] = self.session.declare_publisher(keys.prediction(car), express=True)
+        pub.put(pred.to_bytes())
+
+    # ------------------------------------------------------------ queries
+    def _on_query(self, query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        self._queries.submit(self._answer, query, payload)
+
+    def _answer(self, query, payload: bytes) -> None:
+        key = str(query.key_expr)
+        try:
+            frames = decode_window(payload, max_frames=max(64, self.context))
+            if len(frames) != self.context:
+                raise InputError(f"window has {len(frames)} frames; the model needs {self.context}", "wrong_count")
+            engine = self.pipeline.engine
+            images = np.stack([to_rgb(f, engine.shape, self.pipeline.settings.resize) for f in frames])
+            resp = self.pipeline.predict_images(images)
+            last = frames[-1].meta
+            resp["frame_id"], resp["capture_time_ns"] = last.frame_id, last.capture_time_ns
+            query.reply(key, json.dumps(resp).encode())
+            self.pipeline.metrics.queries.labels("zenoh", "ok").inc()
+        except InputError as exc:
+            self.pipeline.metrics.queries.labels("zenoh", "error").inc()
+            query.reply_err(json.dumps({"error": {"code": exc.code, "message": str(exc)}}).encode())
+        except Exception as exc:
+            self.pipeline.metrics.queries.labels("zenoh", "error").inc()
+            log.exception("query failed")
+            query.reply_err(json.dumps({"error": {"code": "internal", "message": str(exc)}}).encode())
+        finally:
+            query.drop()

@@ -1,0 +1,104 @@
+"""Per-car windows, the encoder-feature cache, batching and config merging, with real (small) models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from inference_server.config import load_settings
+from inference_server.engine import Engine
+from inference_server.metrics import ServerMetrics
+from inference_server.pipeline import Arrival, Pipeline
+from inference_server.sessions import CarSession, SessionTable
+from protocol import bezier
+from protocol.errors import UsageError
+from protocol.messages import FrameMeta
+from tests.inference_server.serving_helpers import frame_bytes, settings, small_model
+
+
+def _meta(i: int, t_ns: int | None = None) -> FrameMeta:
+    return FrameMeta(frame_id=i, capture_time_ns=t_ns if t_ns is not None else i * 16_000_000, width=4, height=2)
+
+
+def test_ring_keeps_last_c_frames_in_order_and_resets_on_gaps():
+    s = CarSession("a", context=3)
+    for i in range(5):
+        s.push(_meta(i), torch.full((3, 2, 4), float(i)), torch.full((2,), float(i)), 0)
+    feats, frames = s.window()
+    assert feats[:, 0].tolist() == [2.0, 3.0, 4.0]
+    assert frames[:, 0, 0, 0].tolist() == [2.0, 3.0, 4.0]
+    assert s.ready
+    assert s.push(_meta(7), torch.zeros(3, 2, 4), torch.zeros(2), 0)  # gap of 3 > max_frame_gap 1
+    assert s.count == 1 and not s.ready
+    assert s.push(_meta(2), torch.zeros(3, 2, 4), torch.zeros(2), 0)  # backwards: a new agent session
+    assert not s.push(_meta(3), torch.zeros(3, 2, 4), torch.zeros(2), 0)
+    assert s.push(_meta(4, t_ns=10**10), torch.zeros(3, 2, 4), torch.zeros(2), 0)  # capture clock jumped
+    assert s.resets == 3
+
+
+def test_idle_sessions_expire():
+    t = SessionTable(context=2, idle_timeout_s=0.5)
+    t.get("a").last_seen -= 1.0
+    t.get("b")
+    assert t.expire() == ["a"] and list(t.sessions) == ["b"]
+
+
+@pytest.mark.parametrize("name", ["bezier", "waypoint_no3d"])
+def test_cached_features_give_the_same_prediction_as_a_full_forward(name):
+    model = small_model(name)
+    engine = Engine(model, "cpu", "eager", 1)
+    pipe = Pipeline(engine, settings(), ServerMetrics())
+    c = engine.context
+    frames = [frame_bytes("car1", i) for i in range(c + 3)]
+    got = []
+    for payload, _ in frames:  # one frame per step: each arrival costs one image through the encoder
+        pipe.step([Arrival("car1", payload, 0)], lambda car, p: got.append(p))
+    assert len(got) == 4 and [p.frame_id for p in got] == list(range(c - 1, c + 3))
+    window = np.stack([img for _, img in frames[-c:]])
+    full = engine.predict_window(window[None])[0]
+    expect = full if name == "bezier" else bezier.fit(full.astype(np.float64), 7)
+    np.testing.assert_allclose(np.array(got[-1].control_points), expect, rtol=1e-4, atol=1e-5)
+    assert got[-1].order == 7 and got[-1].horizon_s == model.metadata.horizon_s
+
+
+def test_cars_ready_together_share_one_head_batch_and_garbage_is_counted():
+    engine = Engine(small_model("bezier_no3d"), "cpu", "eager", 1)
+    metrics = ServerMetrics()
+    pipe = Pipeline(engine, settings(), metrics)
+    c = engine.context
+    for i in range(c - 1):
+        pipe.step([Arrival(car, frame_bytes(car, i)[0], 0) for car in ("a", "b", "c")], lambda *_: None)
+    got = []
+    arrivals = [Arrival(car, frame_bytes(car, c - 1)[0], 0) for car in ("a", "b", "c")]
+    arrivals += [Arrival("d", b"garbage", 0), Arrival("e", frame_bytes("e", 0, h=10, w=10)[0], 0)]
+    assert pipe.step(arrivals, lambda car, p: got.append(car)) == 3
+    assert sorted(got) == ["a", "b", "c"]
+    batch = {s.name: s.value for m in metrics.batch.collect() for s in m.samples}
+    assert batch["deepracing_server_batch_size_count"] == 1 and batch["deepracing_server_batch_size_sum"] == 3
+    drops = {
+        s.labels["reason"]: s.value
+        for m in metrics.frames_dropped.collect()
+        for s in m.samples
+        if s.name.endswith("_total")
+    }
+    assert drops == {"malformed_frame": 1, "wrong_shape": 1}
+
+
+def test_settings_precedence_defaults_file_env_flags(tmp_path, monkeypatch):
+    cfg = tmp_path / "server.toml"
+    cfg.write_text(
+        '[server]\nhttp_port = 9001\ndevice = "cpu"\nname = "fromfile"\n[server.zenoh]\nmode = "client"\n'
+        'connect = ["tcp/127.0.0.1:7000"]\n'
+    )
+    monkeypatch.setenv("DEEPRACING_SERVER_HTTP_PORT", "9002")
+    monkeypatch.setenv("DEEPRACING_SERVER_NAME", "fromenv")
+    s = load_settings(cfg, name="fromflag", http_port=None)
+    assert (s.device, s.http_port, s.name, s.zenoh.mode) == ("cpu", 9002, "fromflag", "client")
+    assert load_settings().http_host == "127.0.0.1"
+    with pytest.raises(UsageError, match="device"):
+        load_settings(device="tpu")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("http_port = [")
+    with pytest.raises(UsageError, match="not valid TOML"):
+        load_settings(bad)
