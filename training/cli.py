@@ -1,0 +1,158 @@
+"""``deepracing collect | label | train | export`` (heavy imports happen inside the handlers)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from protocol.errors import UsageError
+
+MODELS = ("pilotnet", "cnn_lstm", "waypoint", "waypoint_no3d", "bezier", "bezier_no3d")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 200x66, not {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"size must be positive, not {text!r}")
+    return w, h
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("collect", help="drive the simulator with the expert and record training sessions")
+    p.add_argument("--out", type=Path, default=Path("runs/recordings"), help="directory for the .mcap sessions")
+    p.add_argument("--track", default="builtin")
+    p.add_argument("--sessions", type=int, default=8, help="number of recordings (each a different variation)")
+    p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per session")
+    p.add_argument("--frame-rate", type=float, default=30.0, help="recorded frames per simulated second")
+    p.add_argument("--size", type=_size, default=(200, 66), help="frame size WIDTHxHEIGHT (model size)")
+    p.add_argument("--encoding", choices=("raw", "jpeg"), default="raw")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-offset", type=float, default=2.0, help="largest lateral offset of the followed line (m)")
+    p.add_argument("--speed-min", type=float, default=0.8, help="smallest expert speed scale")
+    p.add_argument("--speed-max", type=float, default=1.0, help="largest expert speed scale")
+    p.add_argument("--perturb-every", type=float, default=6.0, help="mean seconds between recovery perturbations")
+    p.add_argument("--colour-jitter", type=float, default=0.15, help="renderer colour variation (0..0.5)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_collect)
+
+    p = subparsers.add_parser("label", help="recordings (.mcap) → a labelled training dataset")
+    p.add_argument("recordings", nargs="+", type=Path, help=".mcap files or directories of them")
+    p.add_argument("--out", type=Path, required=True, help="dataset directory to write")
+    p.add_argument("--horizon", type=float, default=1.4, help="label horizon in seconds")
+    p.add_argument("--points", type=int, default=60, help="label samples over the horizon")
+    p.add_argument("--order", type=int, default=7, help="Bézier order of the fitted labels")
+    p.add_argument("--size", type=_size, default=(200, 66), help="model image size WIDTHxHEIGHT")
+    p.add_argument("--val-fraction", type=float, default=0.2, help="share of recordings held out")
+    p.add_argument("--val", nargs="*", default=None, help="names of the recordings to hold out")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_label)
+
+    p = subparsers.add_parser("train", help="train one of the six model configurations")
+    p.add_argument("model", choices=MODELS)
+    p.add_argument("--data", type=Path, required=True, help="dataset directory from `deepracing label`")
+    p.add_argument("--out", type=Path, default=None, help="run directory (default runs/train/MODEL)")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--optimizer", choices=("adamw", "sgd"), default="adamw")
+    p.add_argument("--schedule", choices=("onecycle", "cosine", "constant"), default="onecycle")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (CPU or CUDA)")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mirror", type=float, default=0.5, help="probability of a mirrored sample")
+    p.add_argument("--jitter", type=float, default=0.2, help="colour jitter strength")
+    p.add_argument("--max-steps", type=int, default=0)
+    p.add_argument("--train-limit", type=int, default=0, help="training windows per epoch (0 = all)")
+    p.add_argument("--val-limit", type=int, default=2000)
+    p.add_argument("--order", type=int, default=None, help="Bézier order")
+    p.add_argument("--hidden-size", type=int, default=None)
+    p.add_argument("--extra-calls", type=int, default=None, help="p, the LSTM calls after the context")
+    p.add_argument("--conv3d-width", type=float, default=None, help="width multiplier of the 3D branch")
+    p.add_argument("--num-waypoints", type=int, default=None)
+    p.add_argument("--dropout", type=float, default=0.0)
+    p.add_argument("--model-id", default=None)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_train)
+
+    p = subparsers.add_parser("export", help="checkpoint → TorchScript / ONNX with metadata")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--out", type=Path, default=None, help="directory (default: beside the checkpoint)")
+    p.add_argument("--format", nargs="+", choices=("torchscript", "onnx"), default=["torchscript", "onnx"])
+    p.add_argument("--half", action="store_true", help="also write a float16-weight checkpoint copy")
+    p.set_defaults(func=_export)
+
+
+def _recordings(paths: list[Path]) -> list[Path]:
+    out: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(p.glob("*.mcap"))
+            if not found:
+                raise UsageError(f"{p} holds no .mcap recordings")
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise UsageError(f"recording {p} does not exist")
+    return out
+
+
+def _collect(args) -> int:
+    from training.collect import CollectConfig, collect
+
+    cfg = CollectConfig(
+        out=args.out, track=args.track, sessions=args.sessions, seconds=args.seconds, frame_rate=args.frame_rate,
+        width=args.size[0], height=args.size[1], encoding=args.encoding, seed=args.seed, max_offset_m=args.max_offset,
+        speed_min=args.speed_min, speed_max=args.speed_max, perturb_every_s=args.perturb_every,
+        colour_jitter=args.colour_jitter, progress=not args.no_progress,
+    )  # fmt: skip
+    summary = collect(cfg)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _label(args) -> int:
+    from training.label import label
+
+    if args.horizon <= 0 or args.points < 2 or args.order < 1:
+        raise UsageError("--horizon must be > 0, --points >= 2, --order >= 1")
+    manifest = label(
+        _recordings(args.recordings), args.out, horizon_s=args.horizon, num_points=args.points, order=args.order,
+        image_size=(args.size[1], args.size[0]), val_fraction=args.val_fraction, val_recordings=args.val,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    print(f"dataset {args.out}: {manifest['num_frames']} frames, {manifest['counts']}")
+    return 0
+
+
+def _train(args) -> int:
+    from training.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        model=args.model, data=args.data, out=args.out or Path("runs/train") / args.model, epochs=args.epochs,
+        batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay, optimizer=args.optimizer,
+        schedule=args.schedule, bf16=args.bf16, device=args.device, threads=args.threads, seed=args.seed,
+        mirror=args.mirror, jitter=args.jitter, max_steps=args.max_steps, train_limit=args.train_limit,
+        val_limit=args.val_limit, resume=args.resume, order=args.order, hidden_size=args.hidden_size,
+        extra_calls=args.extra_calls, conv3d_width=args.conv3d_width, num_waypoints=args.num_waypoints,
+        dropout=args.dropout, model_id=args.model_id, progress=not args.no_progress,
+    )  # fmt: skip
+    summary = train(cfg)
+    summary.pop("history", None)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _export(args) -> int:
+    from training.export import export
+
+    out = args.out or args.checkpoint.parent
+    print(json.dumps(export(args.checkpoint, out, list(args.format), half=args.half), indent=2))
+    return 0

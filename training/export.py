@@ -1,0 +1,120 @@
+"""``deepracing export``: a checkpoint → TorchScript (.ts) and/or ONNX (.onnx) with the server's metadata.
+
+Both exported graphs take the normalised window (B, C, 3, H, W) float32, like ``DrivingModel.forward``.
+The metadata travels inside the file (TorchScript ``_extra_files['metadata.json']``, ONNX
+``metadata_props['deepracing.metadata']``) and beside it as ``<file>.json``. ``--half`` writes a
+compact copy of the checkpoint with float16 weights (load_checkpoint upcasts them to float32).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from protocol.errors import UsageError
+
+
+def example_input(metadata, batch: int = 1):
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    return torch.randn(batch, metadata.context_length, 3, metadata.image_height, metadata.image_width, generator=g)
+
+
+def export_torchscript(model, path: Path) -> Path:
+    import torch
+
+    with torch.no_grad():
+        traced = torch.jit.trace(model.eval(), example_input(model.metadata), check_trace=False)
+        traced = torch.jit.freeze(traced)
+    meta = model.metadata.model_dump_json()
+    torch.jit.save(traced, str(path), _extra_files={"metadata.json": meta})
+    path.with_suffix(path.suffix + ".json").write_text(meta)
+    return path
+
+
+def export_onnx(model, path: Path, opset: int = 17) -> Path:
+    import onnx
+    import torch
+
+    x = example_input(model.metadata)
+    with torch.no_grad():
+        torch.onnx.export(
+            model.eval(),
+            (x,),
+            str(path),
+            input_names=["frames"],
+            output_names=["output"],
+            dynamic_axes={"frames": {0: "batch"}, "output": {0: "batch"}},
+            opset_version=opset,
+            dynamo=False,
+        )
+    proto = onnx.load(str(path))
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = "deepracing.metadata", model.metadata.model_dump_json()
+    onnx.save(proto, str(path))
+    path.with_suffix(path.suffix + ".json").write_text(model.metadata.model_dump_json())
+    return path
+
+
+def save_half(model, path: Path) -> Path:
+    """The checkpoint with float16 weights: half the size, upcast on load."""
+    import torch
+
+    from inference_server.models.base import CHECKPOINT_FORMAT
+
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    payload = {"format": CHECKPOINT_FORMAT, "metadata": model.metadata.model_dump_json(), "state_dict": state}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(payload, path)
+    return path
+
+
+def check_export(model, path: Path, atol: float = 1e-4) -> float:
+    """Max |exported − eager| on a random window (raises when it exceeds ``atol``)."""
+    import torch
+
+    x = example_input(model.metadata)
+    with torch.no_grad():
+        ref = model.eval()(x).numpy()
+    if path.suffix == ".onnx":
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        got = sess.run(None, {"frames": x.numpy()})[0]
+    else:
+        got = torch.jit.load(str(path))(x).detach().numpy()
+    err = float(abs(got - ref).max())
+    scale = float(abs(ref).max()) + 1.0
+    if err > atol * scale:
+        raise RuntimeError(f"{path.name}: exported output differs from eager by {err:.3g}")
+    return err
+
+
+def export(checkpoint: Path, out_dir: Path, formats: list[str], half: bool = False) -> dict:
+    from inference_server.models.registry import load_checkpoint
+
+    if not checkpoint.is_file():
+        raise UsageError(f"checkpoint {checkpoint} does not exist")
+    try:
+        model = load_checkpoint(checkpoint)
+    except (ValueError, RuntimeError, KeyError) as exc:
+        raise UsageError(f"{checkpoint}: cannot load: {exc}") from None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = checkpoint.stem
+    result: dict = {"checkpoint": str(checkpoint), "files": {}, "max_abs_error": {}}
+    for fmt in formats:
+        if fmt == "torchscript":
+            p = export_torchscript(model, out_dir / f"{stem}.ts")
+        elif fmt == "onnx":
+            p = export_onnx(model, out_dir / f"{stem}.onnx")
+        else:
+            raise UsageError(f"unknown export format {fmt!r} (torchscript, onnx)")
+        result["files"][fmt] = str(p)
+        result["max_abs_error"][fmt] = check_export(model, p)
+    if half:
+        result["files"]["half"] = str(save_half(model, out_dir / f"{stem}.half.pt"))
+    (out_dir / f"{stem}.export.json").write_text(json.dumps(result, indent=2))
+    return result

@@ -1,0 +1,285 @@
+"""``deepracing label``: recordings (MCAP) → a labelled dataset (see training.dataset for the format).
+
+Per frame, as the paper: its session time (FrameMeta.session_time when the agent stamped it, else an
+offline robust clock fit of the recorded (receive time, session time) pairs — protocol.clock's
+regression, shifted onto the least-delayed samples); the ego pose at that time from a cubic spline
+of positions and a rotation spline of orientations over session time; the poses over the next
+``horizon_s`` seconds (by time, not packet count) at K uniform times, expressed in the ego frame at
+the frame's time (x forward, y left: built from the forward and right vectors, left = −right, so
+the game's handedness never enters); velocities in that frame; steering/throttle/brake at the
+frame's time; and the least-squares Bézier fit of each label (protocol.bezier.fit). Everything is
+vectorised over frames: one spline per telemetry segment, evaluated at all N×K times at once.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from protocol.errors import UsageError
+
+GAP_S = 0.25  # a telemetry gap longer than this splits a recording into segments
+
+
+@dataclass
+class PoseTrack:
+    """Ego telemetry of one recording as arrays (sorted by session time, duplicates removed)."""
+
+    t: np.ndarray  # (M,) session time s
+    receive_ns: np.ndarray  # (M,) agent clock
+    position: np.ndarray  # (M, 3) world
+    forward: np.ndarray  # (M, 3) unit
+    right: np.ndarray  # (M, 3) unit
+    controls: np.ndarray  # (M, 3) steer (+left), throttle, brake
+    session_uid: np.ndarray  # (M,)
+
+
+def _telemetry_arrays(rec) -> PoseTrack | None:
+    rows = []
+    for t in rec.telemetry():
+        p, f, r = t.position, t.forward, t.right
+        rows.append(
+            (t.session_time, t.receive_time_ns, p.x, p.y, p.z, f.x, f.y, f.z, r.x, r.y, r.z,
+             t.steer, t.throttle, t.brake, t.session_uid)
+        )  # fmt: skip
+    if not rows:
+        return None
+    a = np.array(rows, dtype=np.float64)
+    recv = np.array([r[1] for r in rows], dtype=np.int64)
+    uid = np.array([r[14] for r in rows], dtype=np.uint64)
+    return PoseTrack(a[:, 0], recv, a[:, 2:5], a[:, 5:8], a[:, 8:11], a[:, 11:14], uid)
+
+
+def _datagram_arrays(rec) -> PoseTrack | None:
+    """Fallback for recordings without a telemetry channel: decode the game's motion packets."""
+    try:
+        from protocol import f1
+        from protocol.f1.ego import EgoTracker
+    except ImportError:
+        return None
+    tracker = EgoTracker()
+    rows = []
+    for recv, payload in rec.datagrams():
+        pkt = f1.decode(payload)
+        if isinstance(pkt, f1.Rejection):
+            continue
+        t = tracker.feed(pkt, recv)
+        if t is None:
+            continue
+        p, f, r = t.position, t.forward, t.right
+        rows.append((t.session_time, recv, p.x, p.y, p.z, f.x, f.y, f.z, r.x, r.y, r.z, t.steer, t.throttle, t.brake))
+    if not rows:
+        return None
+    a = np.array(rows, dtype=np.float64)
+    return PoseTrack(
+        a[:, 0], a[:, 1].astype(np.int64), a[:, 2:5], a[:, 5:8], a[:, 8:11], a[:, 11:14], np.zeros(len(a), np.uint64)
+    )
+
+
+def _clean(track: PoseTrack) -> PoseTrack:
+    order = np.argsort(track.t, kind="stable")
+    t = track.t[order]
+    keep = np.ones(len(t), bool)
+    keep[1:] = np.diff(t) > 1e-9  # the game repeats a session time across packets of one frame
+    idx = order[keep]
+    return PoseTrack(*(getattr(track, f)[idx] for f in PoseTrack.__dataclass_fields__))
+
+
+def frame_session_times(capture_ns: np.ndarray, stamped: np.ndarray, track: PoseTrack) -> np.ndarray:
+    """Session time of each frame: the agent's stamp where present, else the offline clock fit."""
+    from protocol.clock import robust_fit
+
+    out = stamped.astype(np.float64).copy()
+    missing = ~np.isfinite(out)
+    if missing.any():
+        ref = int(track.receive_ns.min())
+        x = (track.receive_ns - ref) / 1e9
+        a, b, mask = robust_fit(x, track.t)
+        # network delay only adds to receive times: put the line on the least-delayed samples
+        a += float(np.quantile(track.t[mask] - (a + b * x[mask]), 0.9))
+        out[missing] = a + b * (capture_ns[missing] - ref) / 1e9
+    return out
+
+
+def _rotations(forward: np.ndarray, right: np.ndarray):
+    """Proper rotations whose columns are ego x (forward), ego y (left), and their cross product."""
+    from scipy.spatial.transform import Rotation
+
+    f = forward / np.linalg.norm(forward, axis=1, keepdims=True)
+    left = -right
+    left = left - f * np.sum(left * f, axis=1, keepdims=True)  # re-orthogonalise quantised vectors
+    left /= np.linalg.norm(left, axis=1, keepdims=True)
+    up = np.cross(f, left)
+    return Rotation.from_matrix(np.stack([f, left, up], axis=2))
+
+
+def label_segment(
+    t: np.ndarray, pos: np.ndarray, fwd: np.ndarray, right: np.ndarray, controls: np.ndarray,
+    frame_t: np.ndarray, horizon_s: float, num_points: int,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """Labels for frames (times ``frame_t``, all inside [t0, t_end − horizon]) from one continuous segment."""
+    from scipy.interpolate import CubicSpline
+    from scipy.spatial.transform import RotationSpline
+
+    spline = CubicSpline(t, pos, axis=0)
+    rots = RotationSpline(t, _rotations(fwd, right))
+    ego = rots(frame_t).as_matrix()  # (N, 3, 3) columns: forward, left, up (world)
+    axes = ego[:, :, :2]  # (N, 3, 2)
+    times = frame_t[:, None] + np.linspace(0.0, horizon_s, num_points)[None, :]  # (N, K)
+    p = spline(times.ravel()).reshape(*times.shape, 3)
+    v = spline(times.ravel(), 1).reshape(*times.shape, 3)
+    p0 = spline(frame_t)
+    rel = p - p0[:, None, :]
+    positions = np.einsum("nkd,nde->nke", rel, axes)
+    velocities = np.einsum("nkd,nde->nke", v, axes)
+    ctrl = np.stack([np.interp(frame_t, t, controls[:, j]) for j in range(3)], axis=1)
+    speed = np.linalg.norm(spline(frame_t, 1), axis=1)
+    return {"positions": positions, "velocities": velocities, "controls": ctrl, "speed": speed}
+
+
+def _segments(t: np.ndarray, uid: np.ndarray) -> list[slice]:
+    cut = np.flatnonzero((np.diff(t) > GAP_S) | (uid[1:] != uid[:-1])) + 1
+    bounds = np.concatenate([[0], cut, [len(t)]])
+    return [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b - a >= 4]
+
+
+def _resize(img: np.ndarray, h: int, w: int) -> np.ndarray:
+    if img.shape[:2] == (h, w):
+        return img
+    import cv2
+
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def label_recording(path: Path, horizon_s: float, num_points: int, image_size: tuple[int, int]) -> dict:
+    """One recording → frames (N, H, W, 3) and label arrays for its frames whose horizon is covered."""
+    from protocol.recording import RecordingError, open_recording
+
+    try:
+        rec = open_recording(path)
+        track = _telemetry_arrays(rec) or _datagram_arrays(rec)
+    except RecordingError as exc:
+        raise UsageError(str(exc)) from None
+    if track is None:
+        raise UsageError(f"{path}: no telemetry or decodable motion packets to label from")
+    track = _clean(track)
+    h, w = image_size
+    metas, images = [], []
+    for meta, data in rec.encoded_frames():
+        metas.append((meta.capture_time_ns, np.nan if meta.session_time is None else meta.session_time, meta.frame_id))
+        images.append((meta, data))
+    if not images:
+        raise UsageError(f"{path}: no frames")
+    m = np.array(metas, dtype=np.float64)
+    capture_ns = np.array([x[0] for x in metas], dtype=np.int64)
+    ft = frame_session_times(capture_ns, m[:, 1], track)
+
+    keep_idx, parts, seg_ids = [], [], []
+    for si, seg in enumerate(_segments(track.t, track.session_uid)):
+        t = track.t[seg]
+        sel = np.flatnonzero((ft >= t[0]) & (ft <= t[-1] - horizon_s))
+        if len(sel) == 0:
+            continue
+        parts.append(
+            label_segment(
+                t,
+                track.position[seg],
+                track.forward[seg],
+                track.right[seg],
+                track.controls[seg],
+                ft[sel],
+                horizon_s,
+                num_points,
+            )
+        )
+        keep_idx.append(sel)
+        seg_ids.append(np.full(len(sel), si, np.int32))
+    if not keep_idx:
+        raise UsageError(f"{path}: no frame has {horizon_s} s of telemetry after it")
+    idx = np.concatenate(keep_idx)
+    from protocol.recording import decode_image
+
+    frames = np.empty((len(idx), h, w, 3), np.uint8)
+    for j, i in enumerate(idx):
+        meta, data = images[i]
+        frames[j] = _resize(decode_image(meta, data), h, w)
+    out = {k: np.concatenate([p[k] for p in parts]).astype(np.float32) for k in parts[0]}
+    # a frame-id jump (dropped frames) also breaks the window contiguity
+    fid = m[idx, 2]
+    seg = np.concatenate(seg_ids)
+    brk = np.concatenate([[0], np.cumsum((np.diff(fid) != 1) | (np.diff(seg) != 0))]).astype(np.int32)
+    out.update(frames=frames, session_time=ft[idx], segment_local=brk, metadata=dict(rec.metadata))
+    return out
+
+
+def label(
+    recordings: list[Path],
+    out_dir: Path,
+    horizon_s: float = 1.4,
+    num_points: int = 60,
+    order: int = 7,
+    image_size: tuple[int, int] = (66, 200),
+    val_fraction: float = 0.2,
+    val_recordings: list[str] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Label every recording and write one dataset; returns its manifest."""
+    from protocol import bezier
+    from training.dataset import write_dataset
+
+    if not recordings:
+        raise UsageError("no recordings to label")
+    for p in recordings:
+        if not p.is_file():
+            raise UsageError(f"recording {p} does not exist")
+    it = recordings
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(recordings, desc="label", unit="rec")
+    per = []
+    for p in it:
+        per.append(label_recording(p, horizon_s, num_points, image_size))
+    names = [str(p) for p in recordings]
+    if val_recordings:
+        val = [i for i, p in enumerate(recordings) if p.name in val_recordings or str(p) in val_recordings]
+    elif len(recordings) > 1 and val_fraction > 0:
+        k = max(1, round(len(recordings) * val_fraction))
+        val = list(np.linspace(len(recordings) - 1, 0, k, endpoint=False).round().astype(int)[::-1])
+        val = sorted({int(v) for v in val})
+    else:
+        val = []
+    frames = np.concatenate([r["frames"] for r in per]) if len(per) > 1 else per[0]["frames"]
+    arrays: dict[str, np.ndarray] = {
+        k: np.concatenate([r[k] for r in per]) for k in ("positions", "velocities", "controls", "speed")
+    }
+    arrays["session_time"] = np.concatenate([r["session_time"] for r in per])
+    arrays["recording"] = np.concatenate([np.full(len(r["frames"]), i, np.int32) for i, r in enumerate(per)])
+    offs = np.cumsum([0] + [int(r["segment_local"].max()) + 1 for r in per])
+    arrays["segment"] = np.concatenate([r["segment_local"] + offs[i] for i, r in enumerate(per)]).astype(np.int32)
+    arrays["bezier"] = bezier.fit(arrays["positions"].astype(np.float64), order).astype(np.float32)
+    rates = []
+    for r in per:
+        st = r["session_time"]
+        if len(st) > 1:
+            rates.append(1.0 / float(np.median(np.diff(st))))
+    manifest = {
+        "name": out_dir.name,
+        "recordings": names,
+        "recording_frames": [len(r["frames"]) for r in per],
+        "recording_metadata": [r["metadata"] for r in per],
+        "horizon_s": horizon_s,
+        "label_times": "linspace(0, horizon_s, num_points)",
+        "frame_rate_hz": float(np.median(rates)) if rates else 0.0,
+        "split": {"by": "recording", "val_recordings": val, "val_names": [names[i] for i in val]},
+        "counts": {
+            "train": int(np.sum(~np.isin(arrays["recording"], val))),
+            "val": int(np.sum(np.isin(arrays["recording"], val))),
+        },
+    }
+    write_dataset(out_dir, frames, arrays, manifest)
+    return json.loads((out_dir / "manifest.json").read_text())
