@@ -1,0 +1,264 @@
+"""The simulated world: one car on one track, stepped at a fixed frame rate with physics sub-steps.
+
+``Simulator.step(steer, throttle, brake)`` advances one frame (``1 / frame_rate`` s, default 60 Hz)
+made of ``physics_hz / frame_rate`` vehicle sub-steps. Laps are counted by progress along the
+centre line (the unwrapped lap distance), not by a start zone. Poses are reported in the game's
+world frame: ``x`` and ``z`` on the ground, ``y`` up.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from simulator.track import Track, load_track
+from simulator.vehicle import Vehicle, VehicleConfig, VehicleState
+
+
+class CameraConfig(BaseModel):
+    """The driver's-eye camera (a pinhole looking along the car's heading)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    fov_deg: float = Field(80.0, gt=10, lt=170, description="horizontal field of view")
+    height_m: float = Field(1.0, gt=0.1, description="eye height above the ground")
+    pitch_deg: float = Field(-2.0, description="camera pitch, negative looks down")
+    forward_m: float = Field(-0.4, description="eye position ahead of the centre of gravity")
+    width: int = Field(1280, gt=0)
+    height: int = Field(720, gt=0)
+    view_distance_m: float = Field(400.0, gt=10)
+
+
+class LookConfig(BaseModel):
+    """Colour/lighting variation for data diversity; jitter is drawn from the simulator's seed."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    brightness: float = Field(1.0, gt=0, description="overall brightness multiplier")
+    colour_jitter: float = Field(0.0, ge=0, le=0.5, description="± relative random tint per palette colour")
+    sky_rgb: tuple[int, int, int] = (110, 160, 225)
+    show_cockpit: bool = True
+
+
+class SimConfig(BaseModel):
+    """Everything a run needs; the defaults run the demo on the built-in circuit."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    track: str = "builtin"
+    vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
+    physics_hz: float = Field(240.0, ge=120)
+    frame_rate: float = Field(60.0, gt=0, description="frames (steps) per simulated second")
+    camera: CameraConfig = Field(default_factory=CameraConfig)
+    look: LookConfig = Field(default_factory=LookConfig)
+
+
+@dataclass(frozen=True, slots=True)
+class SimState:
+    """A snapshot of the car after a step (world frame: x, z ground, y up; SI units)."""
+
+    time: float
+    frame: int
+    position: np.ndarray  # (3,) x, y, z
+    velocity: np.ndarray  # (3,)
+    forward: np.ndarray  # (3,) unit
+    right: np.ndarray  # (3,) unit
+    yaw: float  # ground-plane heading, rad, CCW from +x towards +z
+    yaw_rate: float
+    speed: float
+    vx: float
+    vy: float
+    steer: float  # commanded, −1..1, +1 = full left
+    steer_angle: float  # front wheels, rad, +left
+    throttle: float  # actuator 0..1
+    brake: float
+    gear: int
+    rpm: float
+    g_lat: float
+    g_lon: float
+    lap: int  # 1-based current lap
+    lap_distance: float  # m along the centre line from the start line
+    total_distance: float  # unwrapped progress since reset (m)
+    lap_time: float  # s since the current lap started
+    last_lap_time: float  # s, 0 before the first completed lap
+    lap_times: tuple[float, ...] = field(default=())
+
+    @property
+    def xz(self) -> np.ndarray:
+        return self.position[[0, 2]]
+
+
+class Simulator:
+    """One car on one track. See the ``simulator`` package docstring for the API tour."""
+
+    def __init__(self, config: SimConfig | None = None, seed: int = 0, track: Track | None = None):
+        self.config = config or SimConfig()
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.track = track if track is not None else load_track(self.config.track)
+        self.vehicle = Vehicle(self.config.vehicle, self.config.physics_hz)
+        self.substeps = max(1, round(self.config.physics_hz / self.config.frame_rate))
+        self.dt = 1.0 / self.config.frame_rate
+        self._renderers: dict[tuple[int, int], object] = {}
+        self._udp = None
+        self.reset()
+
+    # ------------------------------------------------------------------ control
+
+    def reset(
+        self,
+        progress: float | None = None,
+        lateral: float = 0.0,
+        heading: float = 0.0,
+        speed: float | None = None,
+    ) -> SimState:
+        """Put the car on the racing line at lap distance ``progress`` (default: the start line),
+        ``lateral`` m to the left of it, ``heading`` rad off its direction, at ``speed`` m/s
+        (default 0 at the start line, 40 m/s elsewhere); restarts time, laps and the frame count."""
+        tr = self.track
+        if progress is None:
+            xz, yaw = tr.start_pose()
+        else:
+            i = int(np.argmin(np.abs(((tr.raceline_progress - progress) + tr.length / 2) % tr.length - tr.length / 2)))
+            xz, yaw = tr.raceline.xy[i].copy(), float(tr.raceline.heading[i])
+        i = int(tr.raceline.project(xz[None])[2][0])
+        xz = xz + tr.raceline.normal[i] * lateral
+        if speed is None:
+            speed = 0.0 if progress is None else 40.0
+        self.vehicle.state = VehicleState(x=float(xz[0]), z=float(xz[1]), yaw=float(yaw + heading), vx=float(speed))
+        self.time = 0.0
+        self.frame = 0
+        s0 = float(tr.progress(xz[None])[0])
+        self._last_s = s0
+        self._total = s0 if s0 < tr.length / 2 else s0 - tr.length
+        self._lap_start_total = 0.0 if progress is None else math.floor(self._total / tr.length) * tr.length
+        self._lap_start_time = 0.0
+        self._lap_times: list[float] = []
+        self._cmd = (0.0, 0.0, 0.0)
+        self._state = self._snapshot()
+        return self._state
+
+    def step(self, steer: float, throttle: float, brake: float, frames: int = 1) -> SimState:
+        """Hold the command for ``frames`` frames (each ``1/frame_rate`` s); return the new state."""
+        steer = min(1.0, max(-1.0, float(steer)))
+        self._cmd = (steer, float(throttle), float(brake))
+        veh = self.vehicle
+        tr = self.track
+        for _ in range(frames):
+            for _ in range(self.substeps):
+                veh.step(steer, throttle, brake)
+            self.time += self.dt
+            self.frame += 1
+            st = veh.state
+            s = float(tr.progress(np.array([[st.x, st.z]]))[0])
+            ds = s - self._last_s
+            if ds > tr.length / 2:
+                ds -= tr.length
+            elif ds < -tr.length / 2:
+                ds += tr.length
+            self._last_s = s
+            self._total += ds
+            # A lap ends when the progress passes the next multiple of the length (interpolated).
+            if self._total >= self._lap_start_total + tr.length:
+                over = (self._total - self._lap_start_total - tr.length) / max(st.speed, 1e-3)
+                t_cross = self.time - min(over, self.dt)
+                self._lap_times.append(t_cross - self._lap_start_time)
+                self._lap_start_time = t_cross
+                self._lap_start_total += tr.length
+        self._state = self._snapshot()
+        return self._state
+
+    # ------------------------------------------------------------------ read-outs
+
+    @property
+    def state(self) -> SimState:
+        return self._state
+
+    @property
+    def lap_times(self) -> list[float]:
+        return list(self._lap_times)
+
+    def footprint(self, state: SimState | None = None) -> np.ndarray:
+        """The car's four corners in the ground plane (4, 2)."""
+        st = state or self._state
+        c = self.config.vehicle
+        f = st.forward[[0, 2]]
+        left = np.array([-f[1], f[0]])
+        hl, hw = c.length_m / 2, c.width_m / 2
+        centre = st.xz
+        return np.array(
+            [
+                centre + f * hl + left * hw,
+                centre + f * hl - left * hw,
+                centre - f * hl - left * hw,
+                centre - f * hl + left * hw,
+            ]
+        )
+
+    def _snapshot(self) -> SimState:
+        st = self.vehicle.state
+        tr = self.track
+        cy, sy = math.cos(st.yaw), math.sin(st.yaw)
+        s = self._last_s
+        y = float(tr.height_at(s))
+        vxw = st.vx * cy - st.vy * sy
+        vzw = st.vx * sy + st.vy * cy
+        gear, rpm = self.vehicle.gear_and_rpm(st.speed)
+        lap = len(self._lap_times) + 1
+        return SimState(
+            time=self.time,
+            frame=self.frame,
+            position=np.array([st.x, y, st.z]),
+            velocity=np.array([vxw, 0.0, vzw]),
+            forward=np.array([cy, 0.0, sy]),
+            right=np.array([sy, 0.0, -cy]),
+            yaw=st.yaw,
+            yaw_rate=st.r,
+            speed=st.speed,
+            vx=st.vx,
+            vy=st.vy,
+            steer=self._cmd[0],
+            steer_angle=st.steer_angle,
+            throttle=st.throttle,
+            brake=st.brake,
+            gear=gear,
+            rpm=rpm,
+            g_lat=st.ay / 9.81,
+            g_lon=st.ax / 9.81,
+            lap=lap,
+            lap_distance=float(np.mod(s, tr.length)),
+            total_distance=self._total,
+            lap_time=self.time - self._lap_start_time,
+            last_lap_time=self._lap_times[-1] if self._lap_times else 0.0,
+            lap_times=tuple(self._lap_times),
+        )
+
+    # ------------------------------------------------------------------ outputs
+
+    def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """The driver's view as RGB uint8 (height, width, 3); default size from the camera config."""
+        from simulator.render import Renderer
+
+        w = width or self.config.camera.width
+        h = height or self.config.camera.height
+        r = self._renderers.get((w, h))
+        if r is None:
+            cam = self.config.camera.model_copy(update={"width": w, "height": h})
+            r = Renderer(self.track, cam, self.config.look, seed=self.seed)
+            self._renderers[(w, h)] = r
+        return r.render(self._state)  # type: ignore[attr-defined]
+
+    def telemetry_datagrams(self, packet_format: int = 2019) -> list[bytes]:
+        """The game's UDP packets for the current frame (motion, lap data, car telemetry, session)."""
+        from simulator.udp import TelemetryEncoder
+
+        if self._udp is None or self._udp.packet_format != packet_format:
+            self._udp = TelemetryEncoder(
+                self.track,
+                packet_format,
+                session_uid=int(np.random.default_rng([self.seed, 2019]).integers(1, 2**63 - 1)),
+            )
+        return self._udp.datagrams(self._state)
