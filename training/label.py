@@ -80,29 +80,45 @@ def _datagram_arrays(rec) -> PoseTrack | None:
     )
 
 
-def _clean(track: PoseTrack) -> PoseTrack:
-    order = np.argsort(track.t, kind="stable")
-    t = track.t[order]
-    keep = np.ones(len(t), bool)
-    keep[1:] = np.diff(t) > 1e-9  # the game repeats a session time across packets of one frame
-    idx = order[keep]
+def _subset(track: PoseTrack, idx) -> PoseTrack:
     return PoseTrack(*(getattr(track, f)[idx] for f in PoseTrack.__dataclass_fields__))
 
 
-def frame_session_times(capture_ns: np.ndarray, stamped: np.ndarray, track: PoseTrack) -> np.ndarray:
-    """Session time of each frame: the agent's stamp where present, else the offline clock fit."""
+def split_segments(track: PoseTrack) -> list[PoseTrack]:
+    """Continuous runs in receive order (a reset, a new session or a gap ends one), each sorted by
+    session time with the game's repeated session times removed."""
+    order = np.argsort(track.receive_ns, kind="stable")
+    tr = _subset(track, order)
+    dt = np.diff(tr.t)
+    cut = np.flatnonzero((dt < -1e-6) | (dt > GAP_S) | (tr.session_uid[1:] != tr.session_uid[:-1])) + 1
+    bounds = np.concatenate([[0], cut, [len(tr.t)]])
+    out = []
+    for a, b in itertools.pairwise(bounds):
+        seg = _subset(tr, slice(int(a), int(b)))
+        o = np.argsort(seg.t, kind="stable")
+        keep = np.ones(len(o), bool)
+        keep[1:] = np.diff(seg.t[o]) > 1e-9  # the game repeats a session time across packets of one frame
+        seg = _subset(seg, o[keep])
+        if len(seg.t) >= 4:
+            out.append(seg)
+    return out
+
+
+def clock_fit(track: PoseTrack) -> tuple[int, float, float]:
+    """(reference ns, a, b): session_time ≈ a + b·(agent_ns − ref)/1e9 for one segment.
+
+    protocol.clock's robust regression, then shifted onto the least-delayed samples (network delay
+    only ever adds to receive times), as ClockSync's envelope mode does online.
+    """
     from protocol.clock import robust_fit
 
-    out = stamped.astype(np.float64).copy()
-    missing = ~np.isfinite(out)
-    if missing.any():
-        ref = int(track.receive_ns.min())
-        x = (track.receive_ns - ref) / 1e9
-        a, b, mask = robust_fit(x, track.t)
-        # network delay only adds to receive times: put the line on the least-delayed samples
-        a += float(np.quantile(track.t[mask] - (a + b * x[mask]), 0.9))
-        out[missing] = a + b * (capture_ns[missing] - ref) / 1e9
-    return out
+    ref = int(track.receive_ns.min())
+    x = (track.receive_ns - ref) / 1e9
+    if x[-1] - x[0] < 0.05:
+        return ref, float(np.max(track.t - x)), 1.0
+    a, b, mask = robust_fit(x, track.t)
+    a += float(np.quantile(track.t[mask] - (a + b * x[mask]), 0.9))
+    return ref, a, b
 
 
 def _rotations(forward: np.ndarray, right: np.ndarray):
@@ -141,12 +157,6 @@ def label_segment(
     return {"positions": positions, "velocities": velocities, "controls": ctrl, "speed": speed}
 
 
-def _segments(t: np.ndarray, uid: np.ndarray) -> list[slice]:
-    cut = np.flatnonzero((np.diff(t) > GAP_S) | (uid[1:] != uid[:-1])) + 1
-    bounds = np.concatenate([[0], cut, [len(t)]])
-    return [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b - a >= 4]
-
-
 def _resize(img: np.ndarray, h: int, w: int) -> np.ndarray:
     if img.shape[:2] == (h, w):
         return img
@@ -166,7 +176,6 @@ def label_recording(path: Path, horizon_s: float, num_points: int, image_size: t
         raise UsageError(str(exc)) from None
     if track is None:
         raise UsageError(f"{path}: no telemetry or decodable motion packets to label from")
-    track = _clean(track)
     h, w = image_size
     metas, images = [], []
     for meta, data in rec.encoded_frames():
@@ -174,27 +183,27 @@ def label_recording(path: Path, horizon_s: float, num_points: int, image_size: t
         images.append((meta, data))
     if not images:
         raise UsageError(f"{path}: no frames")
-    m = np.array(metas, dtype=np.float64)
     capture_ns = np.array([x[0] for x in metas], dtype=np.int64)
-    ft = frame_session_times(capture_ns, m[:, 1], track)
+    stamped = np.array([x[1] for x in metas], dtype=np.float64)
+    fids = np.array([x[2] for x in metas], dtype=np.int64)
+    ft_all = np.full(len(metas), np.nan)
 
     keep_idx, parts, seg_ids = [], [], []
-    for si, seg in enumerate(_segments(track.t, track.session_uid)):
-        t = track.t[seg]
-        sel = np.flatnonzero((ft >= t[0]) & (ft <= t[-1] - horizon_s))
+    for si, seg in enumerate(split_segments(track)):
+        # the frames captured while this segment's telemetry was arriving
+        lo, hi = seg.receive_ns.min() - 50_000_000, seg.receive_ns.max()
+        inside = np.flatnonzero((capture_ns >= lo) & (capture_ns <= hi))
+        if len(inside) == 0:
+            continue
+        ref, a, b = clock_fit(seg)
+        ft = np.where(np.isfinite(stamped[inside]), stamped[inside], a + b * (capture_ns[inside] - ref) / 1e9)
+        ok = (ft >= seg.t[0]) & (ft <= seg.t[-1] - horizon_s)
+        sel, ft = inside[ok], ft[ok]
         if len(sel) == 0:
             continue
+        ft_all[sel] = ft
         parts.append(
-            label_segment(
-                t,
-                track.position[seg],
-                track.forward[seg],
-                track.right[seg],
-                track.controls[seg],
-                ft[sel],
-                horizon_s,
-                num_points,
-            )
+            label_segment(seg.t, seg.position, seg.forward, seg.right, seg.controls, ft, horizon_s, num_points)
         )
         keep_idx.append(sel)
         seg_ids.append(np.full(len(sel), si, np.int32))
@@ -209,10 +218,10 @@ def label_recording(path: Path, horizon_s: float, num_points: int, image_size: t
         frames[j] = _resize(decode_image(meta, data), h, w)
     out = {k: np.concatenate([p[k] for p in parts]).astype(np.float32) for k in parts[0]}
     # a frame-id jump (dropped frames) also breaks the window contiguity
-    fid = m[idx, 2]
+    fid = fids[idx]
     seg = np.concatenate(seg_ids)
     brk = np.concatenate([[0], np.cumsum((np.diff(fid) != 1) | (np.diff(seg) != 0))]).astype(np.int32)
-    out.update(frames=frames, session_time=ft[idx], segment_local=brk, metadata=dict(rec.metadata))
+    out.update(frames=frames, session_time=ft_all[idx], segment_local=brk, metadata=dict(rec.metadata))
     return out
 
 

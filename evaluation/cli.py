@@ -1,0 +1,61 @@
+"""``deepracing evaluate-openloop`` and ``deepracing evaluate-closedloop``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate-openloop", help="open-loop errors of checkpoints on a dataset's validation split"
+    )
+    p.add_argument("checkpoints", nargs="+", type=Path)
+    p.add_argument("--data", type=Path, required=True, help="dataset directory from `deepracing label`")
+    p.add_argument("--out", type=Path, default=Path("runs/eval-openloop"))
+    p.add_argument("--split", choices=("val", "train", "all"), default="val")
+    p.add_argument("--limit", type=int, default=0, help="at most this many windows (0 = all)")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_openloop)
+
+    p = subparsers.add_parser("evaluate-closedloop", help="drive the simulator with a model in lockstep (in-process)")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--track", default="builtin")
+    p.add_argument("--laps", type=int, default=1)
+    p.add_argument("--max-seconds", type=float, default=240.0, help="simulated time limit per run")
+    p.add_argument("--runs", type=int, default=1, help="runs from the same start (the paper: 5)")
+    p.add_argument("--frame-rate", type=float, default=None, help="model frame rate (default: the checkpoint's)")
+    p.add_argument("--gamma", type=float, default=0.3, help="pure-pursuit lookahead γ (s)")
+    p.add_argument("--speed-scale", type=float, default=1.0, help="scale of the predicted curve's speed")
+    p.add_argument("--out", type=Path, default=Path("runs/eval-closedloop"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_closedloop)
+
+
+def _openloop(args) -> int:
+    from evaluation.openloop import evaluate_openloop, markdown_table
+
+    report = evaluate_openloop(
+        args.checkpoints, args.data, args.out, split=args.split, limit=args.limit, batch_size=args.batch_size,
+        plots=not args.no_plots, progress=not args.no_progress,
+    )  # fmt: skip
+    print(markdown_table(report["rows"]))
+    print(f"report: {args.out / 'report.md'}")
+    return 0
+
+
+def _closedloop(args) -> int:
+    import json
+
+    from evaluation.closedloop import ClosedLoopConfig, evaluate_closedloop
+
+    cfg = ClosedLoopConfig(
+        checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
+        frame_rate=args.frame_rate, gamma_s=args.gamma, speed_scale=args.speed_scale, out=args.out, seed=args.seed,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    report = evaluate_closedloop(cfg)
+    print(json.dumps(report["summary"], indent=2))
+    return 0
