@@ -64,6 +64,7 @@ class Layout:
 
     __slots__ = (
         "_accessors",
+        "cls",
         "dtype",
         "header_dtype",
         "name",
@@ -132,84 +133,35 @@ class Layout:
         return f"Layout({self.packet_format}, {self.name}, {self.size} bytes)"
 
 
-class _Table:
-    __slots__ = ("header_size", "layouts", "packet_format", "pid_offset")
-
-    def __init__(self, fmt: int) -> None:
-        hdt = spec.header_dtype(fmt)
-        self.packet_format = fmt
-        self.pid_offset = hdt.fields["packet_id"][1]
-        self.header_size = hdt.itemsize
-        self.layouts: dict[int, Layout] = {
-            int(pid): Layout(fmt, int(pid), spec.packet_dtype(fmt, pid)) for pid in spec.packet_ids(fmt)
-        }
-
-
-_TABLES: dict[int, _Table] = {fmt: _Table(fmt) for fmt in FORMATS}
-_F32 = struct.Struct("<f").unpack_from
-_U32 = struct.Struct("<I").unpack_from
-_U64 = struct.Struct("<Q").unpack_from
-
-
-def layout(packet_format: int, packet_id: int) -> Layout:
-    """The layout of a packet type; KeyError if that format has no such packet."""
-    table = _TABLES.get(packet_format)
-    if table is None or packet_id not in table.layouts:
-        raise KeyError(f"no layout for packet format {packet_format}, packet id {packet_id}")
-    return table.layouts[packet_id]
-
-
-def layouts() -> list[Layout]:
-    return [lay for table in _TABLES.values() for lay in table.layouts.values()]
-
-
 class Packet:
     """A decoded datagram: a view over its bytes, with numpy access on demand."""
 
-    __slots__ = ("_data", "buffer", "layout")
+    __slots__ = ("_data", "buffer")
     ok = True
+    # set per layout by _packet_class: the class itself carries the layout and its offsets
+    layout: Layout
+    packet_format: int
+    packet_id: int
+    name: str
+    _acc: dict
 
-    def __init__(self, lay: Layout, buffer: Buffer) -> None:
-        self.layout = lay
-        self.buffer = buffer
-        self._data = None
+    def __new__(cls, lay: Layout, buffer: Buffer) -> Packet:
+        pkt = _new_object(lay.cls)
+        pkt.buffer = buffer
+        return pkt
 
-    # header fields, straight from the buffer
-    @property
-    def packet_format(self) -> int:
-        return self.layout.packet_format
-
-    @property
-    def packet_id(self) -> int:
-        return self.layout.packet_id
-
-    @property
-    def name(self) -> str:
-        return self.layout.name
-
-    @property
-    def session_time(self) -> float:
-        return _F32(self.buffer, self.layout.off_session_time)[0]
-
-    @property
-    def frame_identifier(self) -> int:
-        return _U32(self.buffer, self.layout.off_frame)[0]
-
-    @property
-    def session_uid(self) -> int:
-        return _U64(self.buffer, self.layout.off_session_uid)[0]
-
-    @property
-    def player_car_index(self) -> int:
-        return self.buffer[self.layout.off_player]
+    # header fields (session_time, frame_identifier, session_uid, player_car_index) are
+    # properties made per layout, reading the buffer at fixed offsets
 
     # numpy views
     @property
     def data(self) -> np.void:
         """The whole datagram as a numpy structured record over the buffer (zero-copy)."""
-        if self._data is None:
+        try:
+            return self._data
+        except AttributeError:  # made on first use: decode itself stays a few attribute stores
             self._data = np.frombuffer(self.buffer, self.layout.dtype, count=1)[0]
-        return self._data
+            return self._data
 
     @property
     def header(self) -> np.void:
@@ -217,7 +169,7 @@ class Packet:
 
     def __getitem__(self, key: Any) -> Any:
         """``packet["car_motion_data", 3, "world_position_x"]``: scalar leaves via struct, else numpy."""
-        acc = self.layout.accessor(key)
+        acc = self._acc.get(key) or self.layout.accessor(key)
         if acc is not None:
             return acc[0](self.buffer, acc[1])[0]
         value: Any = self.data
@@ -242,6 +194,63 @@ class Packet:
         )
 
 
+def _packet_class(lay: Layout) -> type[Packet]:
+    """A Packet subclass for one layout, with the header reads compiled to fixed offsets."""
+
+    def reader(unpack: Any, offset: int) -> property:
+        return property(lambda self: unpack(self.buffer, offset)[0])
+
+    return type(
+        f"Packet{lay.packet_format}{lay.name.title().replace('_', '')}",
+        (Packet,),
+        {
+            "__slots__": (),
+            "layout": lay,
+            "packet_format": lay.packet_format,
+            "packet_id": lay.packet_id,
+            "name": lay.name,
+            "_acc": lay._accessors,
+            "session_time": reader(_F32, lay.off_session_time),
+            "frame_identifier": reader(_U32, lay.off_frame),
+            "session_uid": reader(_U64, lay.off_session_uid),
+            "player_car_index": property(lambda self, _o=lay.off_player: self.buffer[_o]),
+        },
+    )
+
+
+class _Table:
+    __slots__ = ("header_size", "layouts", "packet_format", "pid_offset")
+
+    def __init__(self, fmt: int) -> None:
+        hdt = spec.header_dtype(fmt)
+        self.packet_format = fmt
+        self.pid_offset = hdt.fields["packet_id"][1]
+        self.header_size = hdt.itemsize
+        self.layouts: dict[int, Layout] = {}
+        for pid in spec.packet_ids(fmt):
+            lay = Layout(fmt, int(pid), spec.packet_dtype(fmt, pid))
+            lay.cls = _packet_class(lay)
+            self.layouts[int(pid)] = lay
+
+
+_F32 = struct.Struct("<f").unpack_from
+_U32 = struct.Struct("<I").unpack_from
+_U64 = struct.Struct("<Q").unpack_from
+_TABLES: dict[int, _Table] = {fmt: _Table(fmt) for fmt in FORMATS}
+
+
+def layout(packet_format: int, packet_id: int) -> Layout:
+    """The layout of a packet type; KeyError if that format has no such packet."""
+    table = _TABLES.get(packet_format)
+    if table is None or packet_id not in table.layouts:
+        raise KeyError(f"no layout for packet format {packet_format}, packet id {packet_id}")
+    return table.layouts[packet_id]
+
+
+def layouts() -> list[Layout]:
+    return [lay for table in _TABLES.values() for lay in table.layouts.values()]
+
+
 def packet_to_python(lay: Layout, item: tuple) -> dict[str, Any]:
     """Turn ``record.item()`` of a packet into a dict; the event union shows only its live member."""
     out = lay.to_python(item)
@@ -262,8 +271,26 @@ def _reject(kind: RejectionKind, reason: str, size: int, fmt: int | None = None,
     return Rejection(kind, reason, size, fmt, pid)
 
 
+_FAST: dict[int, tuple[int, dict[int, Layout]]] = {f: (t.pid_offset, t.layouts) for f, t in _TABLES.items()}
+_new_object = object.__new__
+
+
 def decode(datagram: Any) -> Packet | Rejection:
     """Decode one UDP payload; returns a :class:`Packet` or a :class:`Rejection`, never raises."""
+    if type(datagram) is bytes:  # the hot path: a valid datagram straight off a socket
+        n = len(datagram)
+        if n > 28:
+            entry = _FAST.get(datagram[0] | (datagram[1] << 8))
+            if entry is not None:
+                lay = entry[1].get(datagram[entry[0]])
+                if lay is not None and lay.size == n:
+                    pkt = _new_object(lay.cls)
+                    pkt.buffer = datagram
+                    return pkt
+    return _decode_checked(datagram)
+
+
+def _decode_checked(datagram: Any) -> Packet | Rejection:
     try:
         if type(datagram) is not bytes and type(datagram) is not bytearray:
             datagram = _as_bytes_view(datagram)
