@@ -187,9 +187,9 @@ class Engine:
     def _candidates(self, accel: str) -> list[str]:
         if accel != "auto":
             return [accel]
-        names = ["eager", "jit"]
-        if self.metadata.use_3d or self.device.type == "cuda":
-            names.append("bf16")
+        names = ["eager", "bf16"]
+        if not self.metadata.use_3d:  # tracing gains nothing on the conv3d-bound models
+            names.append("jit")
         if self.device.type == "cpu":
             names.append("onnx")
         return names
@@ -201,13 +201,14 @@ class Engine:
             win = self.dummy_frames(2 * self.context).view(2, self.context, 3, *self.shape[:2])
             ref_f = self.model.encode_frames(win[0])
             ref = self.model.head(feats_in, win)
-        best: tuple[float, str] | None = None
+        ok: dict[str, _Path] = {}
         for name in self._candidates(accel):
             if name == "onnx" and self.device.type != "cpu":
                 self.rejected[name] = "onnxruntime path is CPU only here"
                 continue
             try:
-                p = self._paths.get(name) or getattr(self, f"_{name}")()
+                with torch.no_grad():
+                    p = self._paths.get(name) or getattr(self, f"_{name}")()
                 with torch.inference_mode():
                     out = p.head(feats_in, win).float()
                     f = p.encode(win[0]).float()
@@ -215,38 +216,43 @@ class Engine:
                 if not torch.isfinite(out).all() or err > _TOLERANCE[name]:
                     self.rejected[name] = f"output differs from eager fp32 by {err:.2e} (limit {_TOLERANCE[name]:.0e})"
                     continue
-                self._paths[name] = p
-                ms = self._time_path(p)
-                self.path_timings_ms[name] = ms
-                if best is None or ms < best[0]:
-                    best = (ms, name)
+                ok[name] = p
             except Exception as exc:  # a path that cannot be built here is skipped, with the reason kept
                 self.rejected[name] = f"{type(exc).__name__}: {exc}"
                 if accel != "auto":
                     from protocol.errors import UsageError
 
                     raise UsageError(f"--accel {name} does not work for this model here: {exc}") from exc
-        self.path = self._paths[best[1]] if best else self._paths["eager"]
+        if accel != "auto" and accel not in ok:
+            from protocol.errors import UsageError
+
+            raise UsageError(f"--accel {accel} is not usable for this model: {self.rejected.get(accel)}")
+        self.path_timings_ms = self._time_paths(ok) if len(ok) > 1 else dict.fromkeys(ok, float("nan"))
+        best = min(ok, key=lambda n: self.path_timings_ms[n]) if len(ok) > 1 else next(iter(ok), "eager")
+        self._paths.update(ok)
+        self.path = self._paths[best]
         for name, p in list(self._paths.items()):
             if p is not self.path and name != "eager":
                 for c in p.cleanup:
                     c.cleanup()
                 del self._paths[name]
 
-    def _time_path(self, p: _Path, iters: int = 8) -> float:
+    def _time_paths(self, paths: dict[str, _Path], rounds: int = 9) -> dict[str, float]:
+        """Median time of one serving step (encode one frame + head) per path, measured round-robin so a
+        load spike from other processes hits every candidate alike."""
         one = self.dummy_frames(1)
         win = self.dummy_frames(self.context).view(1, self.context, 3, *self.shape[:2])
+        times: dict[str, list[float]] = {n: [] for n in paths}
         with torch.inference_mode():
-            feats = p.encode(win[0]).view(1, self.context, -1)
-            times = []
-            for i in range(iters + 2):
-                t0 = time.perf_counter()
-                p.encode(one)
-                out = p.head(feats, win)
-                self._sync(out)
-                if i >= 2:
-                    times.append(time.perf_counter() - t0)
-        return float(np.median(times) * 1e3)
+            feats = {n: p.encode(win[0]).view(1, self.context, -1) for n, p in paths.items()}
+            for r in range(rounds + 2):
+                for n, p in paths.items():
+                    t0 = time.perf_counter()
+                    p.encode(one)
+                    self._sync(p.head(feats[n], win))
+                    if r >= 2:
+                        times[n].append(time.perf_counter() - t0)
+        return {n: float(np.median(v) * 1e3) for n, v in times.items()}
 
     # ----------------------------------------------------------------- calls
     @property

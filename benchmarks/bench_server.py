@@ -1,0 +1,185 @@
+"""Inference-server benchmark through real processes: frames published over Zenoh → prediction received.
+
+Starts ``deepracing server`` as a subprocess per model configuration (the paper's sizes, random
+init unless a shipped checkpoint of that configuration exists), publishes frames at --rate Hz for
+1 and --cars cars, and reports per-frame capture → prediction-received latency, the server's own
+stage breakdown and each car's prediction rate, with the ratio to the paper's 61 ms control loop.
+
+    .venv/bin/python benchmarks/bench_server.py [--configs bezier bezier_no3d] [--seconds 8] [--cars 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+PAPER_LOOP_MS = 61.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_checkpoint(name: str, out: Path) -> Path:
+    from inference_server.models.base import save_checkpoint
+    from inference_server.models.registry import build_model, default_metadata
+
+    path = out / f"{name}.pt"
+    save_checkpoint(path, build_model(default_metadata(name)).eval())
+    return path
+
+
+def start_server(ckpt: Path, port: int, accel: str, threads: int) -> subprocess.Popen:
+    cmd = [
+        sys.executable,
+        "-m",
+        "launcher.main",
+        "server",
+        "--checkpoint",
+        str(ckpt),
+        "--no-http",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--accel",
+        accel,
+        "--status-interval",
+        "0",
+        "--name",
+        f"bench{port}",
+    ]
+    if threads:
+        cmd += ["--threads", str(threads)]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def wait_ready(session, name: str, proc: subprocess.Popen, timeout_s: float = 180) -> None:
+    from protocol import keys
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited: {proc.stdout.read()}")
+        if list(session.liveliness().get(keys.alive("server", name), timeout=0.5)):
+            return
+        time.sleep(0.2)
+    raise TimeoutError("server not ready in time")
+
+
+def run_cars(session, cars: int, rate_hz: float, seconds: float) -> dict:
+    from protocol import keys
+    from protocol.frame_codec import encode_frame
+    from protocol.messages import FrameMeta, Prediction
+
+    recv: dict[str, list[tuple[int, int, Prediction]]] = {f"car{i}": [] for i in range(cars)}
+    lock = threading.Lock()
+
+    def on_pred(sample):
+        now = time.monotonic_ns()
+        p = Prediction.from_bytes(sample.payload.to_bytes())
+        with lock:
+            recv[p.car_id].append((now, p.capture_time_ns, p))
+
+    sub = session.declare_subscriber(keys.all_cars("prediction"), on_pred)
+    pubs = {car: session.declare_publisher(keys.frame(car), express=True) for car in recv}
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (66, 200, 3), dtype=np.uint8) for _ in range(8)]
+    period = 1.0 / rate_hz
+    start = time.monotonic()
+    i = 0
+    while time.monotonic() - start < seconds:
+        for car, pub in pubs.items():
+            meta = FrameMeta(car_id=car, frame_id=i, capture_time_ns=time.monotonic_ns(), width=200, height=66)
+            pub.put(encode_frame(meta, images[i % len(images)]))
+        i += 1
+        time.sleep(max(0.0, start + i * period - time.monotonic()))
+    time.sleep(0.3)
+    sub.undeclare()
+    for p in pubs.values():
+        p.undeclare()
+    warm = 1.0  # ignore the first second (window filling, first-call effects)
+    out = {}
+    for car, rows in recv.items():
+        rows = [r for r in rows if (r[1] - rows[0][1]) / 1e9 > warm] if rows else []
+        lat = np.array([(now - cap) / 1e6 for now, cap, _ in rows])
+        model = np.array([p.timing.model_ms for *_, p in rows])
+        out[car] = {
+            "n": len(rows),
+            "rate_hz": len(rows) / max(seconds - warm, 1e-9),
+            "lat": lat,
+            "model": model,
+            "sent": i,
+        }
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--configs", nargs="+", default=["bezier", "bezier_no3d"])
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--rate", type=float, default=60.0)
+    ap.add_argument("--cars", type=int, default=4)
+    ap.add_argument("--accel", default="auto")
+    ap.add_argument("--threads", type=int, default=0)
+    args = ap.parse_args()
+
+    import zenoh
+
+    from protocol.zenoh_config import ZenohSettings
+
+    print(
+        f"bench_server: {os.cpu_count()} CPU core(s); load average {os.getloadavg()[0]:.1f}; paper loop "
+        f"{PAPER_LOOP_MS} ms (GTX 1080Ti)"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.configs:
+            ckpt = make_checkpoint(name, Path(tmp))
+            port = free_port()
+            proc = start_server(ckpt, port, args.accel, args.threads)
+            session = zenoh.open(zenoh.Config.from_json5(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"]).to_json5()))
+            try:
+                wait_ready(session, f"bench{port}", proc)
+                for cars in sorted({1, args.cars}):
+                    res = run_cars(session, cars, args.rate, args.seconds)
+                    lat = np.concatenate([r["lat"] for r in res.values()]) if res else np.array([])
+                    if lat.size == 0:
+                        print(f"{name:12s} cars={cars}: no predictions")
+                        continue
+                    p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
+                    rates = [r["rate_hz"] for r in res.values()]
+                    model = np.concatenate([r["model"] for r in res.values()])
+                    print(
+                        f"{name:12s} cars={cars}: capture→prediction p50 {p50:6.2f} ms p99 {p99:6.2f} ms "
+                        f"(model+encode p50 {np.percentile(model, 50):6.2f} ms); per-car rate min "
+                        f"{min(rates):5.1f} Hz of {args.rate:.0f}; ratio to paper 61 ms: p50 {p50 / PAPER_LOOP_MS:.3f}"
+                    )
+            finally:
+                session.close()
+                proc.send_signal(signal.SIGINT)
+                try:
+                    out, _ = proc.communicate(timeout=15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    out, _ = proc.communicate()
+                for line in out.splitlines():
+                    if "paths tried" in line:
+                        print("   ", line.split(": ", 1)[1])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
