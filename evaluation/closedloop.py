@@ -1,0 +1,209 @@
+"""``deepracing evaluate-closedloop``: a model drives the simulator, in-process and in lockstep.
+
+The simulator steps at its own rate; every 1/frame_rate s the model sees the newest C rendered
+frames (at model size) and its output is held until the next frame. Trajectory outputs go through
+pure pursuit (protocol.pure_pursuit: lookahead γ·v from the rear axle) for steering and a speed
+loop on the curve's own velocity at the lookahead point (Bézier: closed-form derivative; waypoints:
+finite differences); end-to-end outputs are applied directly. Metrics come from
+simulator.metrics (laps, lap time, boundary failures, BFS, TBF, DBF, distance to the racing line).
+A run ends after ``laps`` laps, ``max_seconds``, or when the car is more than ``crash_m`` outside
+the track (a crash: the run did not finish).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from protocol.errors import UsageError
+
+
+class ClosedLoopConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    checkpoint: Path
+    track: str = "builtin"
+    laps: int = Field(default=1, ge=1)
+    max_seconds: float = Field(default=240.0, gt=0)
+    runs: int = Field(default=1, ge=1)
+    sim_rate: float = 60.0
+    frame_rate: float | None = None
+    gamma_s: float = Field(default=0.3, gt=0)
+    min_lookahead_m: float = 6.0
+    speed_scale: float = Field(default=1.0, gt=0)
+    speed_gain: float = 0.5
+    crash_m: float = 8.0
+    out: Path = Path("runs/eval-closedloop")
+    seed: int = 0
+    progress: bool = True
+
+
+class TrajectoryPilot:
+    """Model output (ego frame at the frame's time) → (steer, throttle, brake)."""
+
+    def __init__(self, metadata, vehicle, cfg: ClosedLoopConfig):
+        self.md, self.veh, self.cfg = metadata, vehicle, cfg
+
+    def path(self, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from protocol import bezier
+
+        md = self.md
+        if md.output == "bezier":
+            p = bezier.evaluate(out.astype(np.float64), 60)
+            v = bezier.derivative_seconds(out.astype(np.float64), 60, md.horizon_s)
+            return p, v
+        dt = md.horizon_s / (len(out) - 1)
+        return out.astype(np.float64), np.gradient(out.astype(np.float64), dt, axis=0)
+
+    def control(self, out: np.ndarray, speed: float) -> tuple[float, float, float]:
+        from protocol.pure_pursuit import select_lookahead, steering_angle
+
+        if self.md.output == "controls":
+            a = float(out[1])
+            return float(np.clip(out[0], -1, 1)), float(np.clip(a, 0, 1)), float(np.clip(-a, 0, 1))
+        p, v = self.path(out)
+        rear = p.copy()
+        rear[:, 0] += self.veh.cg_to_rear_m
+        ahead = rear[rear[:, 0] > 0.5]
+        look = max(self.cfg.min_lookahead_m, self.cfg.gamma_s * speed)
+        if len(ahead) == 0:
+            return 0.0, 0.0, 0.5
+        i = select_lookahead(ahead, look)
+        steer = steering_angle(ahead[i], self.veh.wheelbase_m) / self.veh.max_steer_rad
+        j = int(np.flatnonzero(rear[:, 0] > 0.5)[i])
+        v_target = float(np.hypot(*v[j])) * self.cfg.speed_scale
+        err = v_target - speed
+        k = self.cfg.speed_gain
+        if err >= 0:
+            return float(np.clip(steer, -1, 1)), float(np.clip(k * err, 0, 1)), 0.0
+        return float(np.clip(steer, -1, 1)), 0.0, float(np.clip(-k * err, 0, 1))
+
+
+def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
+    import torch
+
+    from simulator.metrics import ClosedLoopMetrics
+    from simulator.track import load_track
+    from simulator.world import SimConfig, Simulator
+
+    md = model.metadata
+    track = load_track(cfg.track)
+    sim = Simulator(SimConfig(track=cfg.track, frame_rate=cfg.sim_rate), seed=cfg.seed + run, track=track)
+    st = sim.reset()
+    frame_rate = cfg.frame_rate or float(md.extra.get("frame_rate_hz", 30.0))
+    k = max(1, round(cfg.sim_rate / frame_rate))
+    pilot = TrajectoryPilot(md, sim.config.vehicle, cfg)
+    metrics = ClosedLoopMetrics(track)
+    c = md.context_length
+    window: list[np.ndarray] = []
+    cmd = (0.0, 0.0, 0.0)
+    steps = round(cfg.max_seconds * cfg.sim_rate)
+    crashed = False
+    outside_since = None
+    model_ms: list[float] = []
+    trace = []
+    for step in range(steps):
+        if step % k == 0:
+            img = sim.render(md.image_width, md.image_height)
+            window.append(img)
+            del window[:-c]
+            frames = window if len(window) == c else [window[0]] * (c - len(window)) + window
+            x = torch.from_numpy(np.stack(frames)[None])
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                out = model(model.normalise(x))[0].numpy()
+            model_ms.append((time.perf_counter() - t0) * 1e3)
+            cmd = pilot.control(out, st.speed)
+        st = sim.step(*cmd)
+        outside = metrics.update(st.time, st.xz, st.forward[[0, 2]])
+        if step % 6 == 0:
+            trace.append((st.time, float(st.position[0]), float(st.position[2]), st.speed, *cmd))
+        if bar is not None:
+            bar.update(1)
+        if outside is not None and outside > cfg.crash_m:
+            outside_since = st.time if outside_since is None else outside_since
+            if st.time - outside_since > 0.5:
+                crashed = True
+                break
+        else:
+            outside_since = None
+        if len(sim.lap_times) >= cfg.laps:
+            break
+    summary = metrics.summary()
+    summary.update(
+        run=run, crashed=crashed, sim_time_s=st.time, model_ms_p50=float(np.median(model_ms)) if model_ms else None
+    )
+    return {"summary": summary, "laps": [lap.to_dict() for lap in metrics.laps()], "trace": trace}
+
+
+def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
+    from inference_server.models.registry import configuration_name, load_checkpoint
+
+    if not cfg.checkpoint.is_file():
+        raise UsageError(f"checkpoint {cfg.checkpoint} does not exist")
+    model = load_checkpoint(cfg.checkpoint)
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.runs * round(cfg.max_seconds * cfg.sim_rate), desc="closed loop", unit="step")
+    runs = [run_once(model, cfg, r, bar) for r in range(cfg.runs)]
+    if bar is not None:
+        bar.close()
+    sums = [r["summary"] for r in runs]
+
+    def mean(key):
+        vals = [s[key] for s in sums if s.get(key) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    summary = {
+        "model": configuration_name(model.metadata),
+        "checkpoint": str(cfg.checkpoint),
+        "track": cfg.track,
+        "runs": cfg.runs,
+        "successful_laps": int(sum(s["laps_completed"] for s in sums)),
+        "crashes": int(sum(s["crashed"] for s in sums)),
+        **{
+            k: mean(k)
+            for k in (
+                "mean_lap_time_s",
+                "boundary_failures",
+                "bfs_m",
+                "tbf_s",
+                "dbf_m",
+                "mean_raceline_distance_m",
+                "distance_m",
+                "model_ms_p50",
+            )
+        },
+    }
+    report = {"summary": summary, "runs": runs, "config": json.loads(cfg.model_dump_json())}
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / "report.json").write_text(json.dumps(report, indent=2))
+    _plot(cfg.out, runs, model.metadata)
+    return report
+
+
+def _plot(out: Path, runs: list[dict], md) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(12, 5))
+    for r in runs:
+        tr = np.asarray(r["trace"])
+        if len(tr):
+            ax[0].plot(tr[:, 1], tr[:, 2], lw=1, label=f"run {r['summary']['run']}")
+            ax[1].plot(tr[:, 0], tr[:, 3], lw=1)
+    ax[0].set_aspect("equal", adjustable="datalim")
+    ax[0].set_title("path (world x, z)")
+    ax[1].set_xlabel("time (s)")
+    ax[1].set_ylabel("speed (m/s)")
+    fig.tight_layout()
+    fig.savefig(out / "closedloop.png", dpi=90)
+    plt.close(fig)
