@@ -314,6 +314,7 @@ def train(cfg: TrainConfig) -> dict:
     t0 = time.perf_counter()
     seen = 0
     history: list[dict] = []
+    step_losses: list[float] = []
     mirror_gen = torch.Generator().manual_seed(cfg.seed + 1000 + rank)
     epoch = start_epoch
     net.train()
@@ -351,6 +352,7 @@ def train(cfg: TrainConfig) -> dict:
             step += 1
             nb += 1
             running += loss.item()
+            step_losses.append(loss.item())
             seen += len(batch["frames"])
             if progress is not None:
                 progress.update(1)
@@ -400,6 +402,7 @@ def train(cfg: TrainConfig) -> dict:
         "best": str(best_path),
         "last": str(last_path),
         "history": history,
+        "step_losses": step_losses,
     }
     if world > 1:
         import torch.distributed as dist

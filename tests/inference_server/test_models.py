@@ -1,0 +1,141 @@
+"""The six model configurations: shapes, the reference implementation's faults fixed, checkpoints."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from inference_server.models.base import save_checkpoint
+from inference_server.models.registry import (
+    CONFIGURATION_NAMES,
+    build_model,
+    configuration_name,
+    default_metadata,
+    load_checkpoint,
+)
+from training.export import save_half
+
+EXPECTED = {
+    "pilotnet": (2,),
+    "cnn_lstm": (2,),
+    "waypoint": (20, 2),
+    "waypoint_no3d": (20, 2),
+    "bezier": (8, 2),
+    "bezier_no3d": (8, 2),
+}
+
+
+def _window(md, b=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(b, md.context_length, 3, md.image_height, md.image_width, generator=g)
+
+
+def test_six_configurations_named():
+    assert set(CONFIGURATION_NAMES) == set(EXPECTED)
+
+
+@pytest.mark.parametrize("name", CONFIGURATION_NAMES)
+def test_output_shapes_float32_and_split(name):
+    md = default_metadata(name)
+    model = build_model(md).eval()
+    assert configuration_name(md) == name
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    x = _window(md)
+    with torch.no_grad():
+        y = model(x)
+        # encode_frames + head (the server's cached path) gives the same answer as forward
+        feats = model.encode_frames(x.flatten(0, 1)).view(2, md.context_length, -1)
+        y2 = model.head(feats, x)
+    assert y.shape == (2, *EXPECTED[name])
+    assert y.dtype == torch.float32
+    torch.testing.assert_close(y, y2)
+    assert md.context_length == (1 if name == "pilotnet" else 5)
+
+
+def test_feature_counts_derived_from_shapes():
+    # the reference only ran with 25 extra calls at hidden 200; any sizes work here
+    for hidden, calls, order in ((64, 10, 3), (200, 25, 7), (32, 7, 5)):
+        md = default_metadata("bezier_no3d", hidden_size=hidden, bezier_order=order, extra={"extra_calls": calls})
+        m = build_model(md).eval()
+        with torch.no_grad():
+            assert m(_window(md, 1)).shape == (1, order + 1, 2)
+    md = default_metadata("bezier", hidden_size=48, extra={"extra_calls": 12, "conv3d_width": 0.25})
+    with torch.no_grad():
+        assert build_model(md).eval()(_window(md, 1)).shape == (1, 8, 2)
+
+
+def test_image_encoder_is_nonlinear():
+    m = build_model(default_metadata("pilotnet")).eval()
+    a, b = torch.randn(2, 3, 66, 200).unbind(0)
+    with torch.no_grad():
+        enc = m.encode_frames
+        lhs = enc(a[None] + b[None])
+        rhs = enc(a[None]) + enc(b[None]) - enc(torch.zeros(1, 3, 66, 200))
+    # a stack of affine layers (the reference's encoder) would make these equal
+    assert (lhs - rhs).abs().max() > 1e-2
+
+
+def test_3d_branch_sees_time_in_order():
+    """The window is permuted (B,C,3,H,W)→(B,3,C,H,W): colour channels stay channels, frames stay time."""
+    md = default_metadata("bezier")
+    m = build_model(md).eval()
+    video = m.video
+    x = _window(md, 1)
+    with torch.no_grad():
+        ref = video.convs(x.permute(0, 2, 1, 3, 4))
+        # swapping two colour channels of every frame must act like permuting conv1's input channels
+        w = video.convs[0][0].weight
+        swapped = x[:, :, [1, 0, 2]]
+        video.convs[0][0].weight.copy_(w[:, [1, 0, 2]])
+        same = video.convs(swapped.permute(0, 2, 1, 3, 4))
+    torch.testing.assert_close(ref, same)
+    with torch.no_grad():
+        rev = m(x.flip(1))
+        fwd = m(x)
+    assert (rev - fwd).abs().max() > 1e-4  # frame order matters
+
+
+def test_no_clamp_on_outputs():
+    m = build_model(default_metadata("pilotnet")).eval()
+    with torch.no_grad():
+        m.fc[-1].bias.fill_(5.0)
+        y = m(_window(m.metadata, 1))
+    assert (y > 1.0).all()
+
+
+@pytest.mark.parametrize("name", ["pilotnet", "waypoint_no3d", "bezier_no3d", "bezier"])
+def test_checkpoint_round_trip_predicts_identically(tmp_path, name):
+    md = default_metadata(name, horizon_s=1.2, model_id=f"t-{name}")
+    model = build_model(md)
+    model.train()
+    x = _window(md, 3)
+    for _ in range(2):  # move the batch-norm statistics away from their initial values
+        model(x)
+    model.eval()
+    with torch.no_grad():
+        ref = model(x)
+    path = tmp_path / f"{name}.pt"
+    save_checkpoint(path, model)
+    loaded = load_checkpoint(path)
+    assert not loaded.training
+    assert loaded.metadata == model.metadata
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x), ref, rtol=0, atol=0)
+    half = load_checkpoint(save_half(model, tmp_path / "half.pt"))
+    assert (tmp_path / "half.pt").stat().st_size < path.stat().st_size * 0.6
+    with torch.no_grad():
+        torch.testing.assert_close(half(x), ref, rtol=0.05, atol=0.05)
+
+
+def test_load_checkpoint_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    torch.save({"weights": 1}, bad)
+    with pytest.raises(ValueError, match="not a DeepRacing checkpoint"):
+        load_checkpoint(bad)
+
+
+def test_unknown_configuration():
+    with pytest.raises(ValueError, match="unknown model configuration"):
+        default_metadata("resnet")
