@@ -1,0 +1,133 @@
+"""``deepracing controller``: turn one car's predictions + telemetry into joystick commands over Zenoh.
+
+Imports zenoh only inside ``_run`` so ``deepracing --help`` stays fast; never imports torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    from protocol.zenoh_config import add_zenoh_arguments
+
+    p = subparsers.add_parser(
+        "controller",
+        help="controller: Bézier predictions + telemetry → steering/throttle/brake commands (pure pursuit)",
+        description="Subscribes deepracing/v1/<car>/prediction and /telemetry, publishes deepracing/v1/<car>/command; "
+        "sends safe commands (steer 0, throttle 0, brake) while no server is alive, before the first prediction and "
+        "when predictions go stale. Settings: defaults < --config FILE (TOML/JSON, a [controller] table is fine) "
+        "< env DEEPRACING_CONTROLLER_* < flags.",
+    )
+    p.add_argument("--config", type=Path, help="TOML or JSON file with controller settings")
+    p.add_argument("--car", help="car id (default 0)")
+    p.add_argument("--gamma", type=float, help="lookahead = gamma · speed, seconds (default 0.5)")
+    p.add_argument("--wheelbase", type=float, dest="wheelbase_m", help="metres (default 3.6)")
+    p.add_argument("--min-lookahead", type=float, dest="min_lookahead_m", help="metres (default 6)")
+    p.add_argument("--max-lookahead", type=float, dest="max_lookahead_m", help="metres (default 80)")
+    p.add_argument("--max-steer", type=float, dest="max_steer_rad", help="wheel angle (rad) of steer ±1 (0.35)")
+    p.add_argument("--samples", type=int, help="uniform samples of the predicted curve (default 60)")
+    p.add_argument("--speed-law", choices=["bangbang", "pi"], help="bangbang (the paper's, default) or pi")
+    p.add_argument("--speed-scale", type=float, help="multiplies the curve's reference speed (default 1)")
+    p.add_argument("--stale-ms", type=float, dest="stale_after_ms", help="prediction age limit (default 100 ms)")
+    p.add_argument("--safe-brake", type=float, help="brake of the safe command (default 0.5)")
+    p.add_argument(
+        "--age-reference",
+        choices=["capture", "receive"],
+        help="measure a prediction's age from frame capture (one host, default) or from its arrival here",
+    )
+    p.add_argument("--no-latency-compensation", dest="compensate_latency", action="store_false", default=None)
+    p.add_argument(
+        "--no-watch-server", dest="watch_server", action="store_false", default=None, help="do not require a server"
+    )
+    p.add_argument("--tick-hz", type=float, help="least command rate between predictions (default 60)")
+    p.add_argument("--status-interval", type=float, dest="status_interval_s", help="seconds between status lines")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
+    p.add_argument("--print-config", action="store_true", help="print the merged settings as JSON and exit")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_zenoh_arguments(p)
+    p.set_defaults(func=_run)
+
+
+_FLAGS = (
+    "car",
+    "gamma",
+    "wheelbase_m",
+    "min_lookahead_m",
+    "max_lookahead_m",
+    "max_steer_rad",
+    "samples",
+    "speed_law",
+    "speed_scale",
+    "stale_after_ms",
+    "safe_brake",
+    "age_reference",
+    "compensate_latency",
+    "watch_server",
+    "tick_hz",
+    "status_interval_s",
+)
+
+
+def settings_from_args(args: argparse.Namespace):
+    from controller.config import load_settings
+    from protocol.zenoh_config import settings_from_args as zenoh_from_args
+
+    flags = {k: getattr(args, k, None) for k in _FLAGS}
+    if args.mode != "peer" or args.connect or args.listen or args.multicast_scouting:
+        flags["zenoh"] = zenoh_from_args(args)
+    return load_settings(args.config, **flags)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from protocol.errors import UsageError
+
+    if args.duration is not None and args.duration <= 0:
+        raise UsageError("--duration must be positive")
+    settings = settings_from_args(args)
+    if args.print_config:
+        print(settings.model_dump_json(indent=2))
+        return 0
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr
+    )
+    from controller.node import ControllerNode, open_session
+
+    stop = threading.Event()
+
+    def _stop(_sig, _frm):
+        stop.set()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    try:
+        session = open_session(settings)
+    except Exception as exc:  # zenoh raises its own error type for unreachable endpoints
+        raise UsageError(
+            f"cannot open the Zenoh session ({settings.zenoh.mode}, connect={settings.zenoh.connect}): {exc}"
+        ) from exc
+    node = ControllerNode(settings, session)
+    try:
+        node.start()
+        print(
+            f"deepracing controller: car {settings.car}, {settings.speed_law} speed law, gamma {settings.gamma:g} s, "
+            f"wheelbase {settings.wheelbase_m:g} m, stale after {settings.stale_after_ms:g} ms; Zenoh "
+            f"{settings.zenoh.mode} listen={settings.zenoh.listen or '-'} connect={settings.zenoh.connect or '-'}",
+            flush=True,
+        )
+        node.run(stop, args.duration)
+    finally:
+        node.close()
+        session.close()
+    st = node.stats
+    print(
+        f"deepracing controller: stopped after {st.commands} commands ({st.safe} safe), {st.predictions} predictions, "
+        f"{st.telemetry} telemetry messages, {st.bad_messages} malformed",
+        flush=True,
+    )
+    return 0

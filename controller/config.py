@@ -1,0 +1,144 @@
+"""Controller configuration: defaults < config file (TOML/JSON) < env ``DEEPRACING_CONTROLLER_*`` < flags.
+
+The defaults drive the simulator's default car (wheelbase 3.6 m, 0.35 rad full lock) in the demo.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from contextvars import ContextVar
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from protocol import keys
+from protocol.errors import UsageError
+from protocol.zenoh_config import ZenohSettings
+
+_CONFIG_FILE: ContextVar[Path | None] = ContextVar("deepracing_controller_config_file", default=None)
+
+
+class ControllerSettings(BaseSettings):
+    """Everything ``deepracing controller`` can be told; env vars are ``DEEPRACING_CONTROLLER_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="DEEPRACING_CONTROLLER_", env_nested_delimiter="__", extra="forbid")
+
+    car: str = Field(default="0", description="car id: subscribes deepracing/v1/<car>/{prediction,telemetry}")
+    # --- pure pursuit
+    wheelbase_m: float = Field(default=3.6, gt=0, description="distance between the axles (L in the paper)")
+    gamma: float = Field(default=0.5, gt=0, description="lookahead = gamma · speed (s)")
+    min_lookahead_m: float = Field(default=6.0, gt=0, description="lookahead floor, so a slow car does not weave")
+    max_lookahead_m: float = Field(default=80.0, gt=0)
+    max_steer_rad: float = Field(default=0.35, gt=0, description="front-wheel angle that maps to steer ±1")
+    samples: int = Field(default=60, ge=2, le=2000, description="uniform samples taken from the predicted curve")
+    compensate_latency: bool = Field(
+        default=True, description="dead-reckon the car's motion from frame capture to now before pursuing"
+    )
+    # --- speed law
+    speed_law: Literal["bangbang", "pi"] = Field(
+        default="bangbang", description="bangbang: the paper's full throttle / full brake; pi: PI + feed-forward"
+    )
+    speed_scale: float = Field(default=1.0, gt=0, description="multiplies the curve's reference speed")
+    max_throttle: float = Field(default=1.0, ge=0, le=1)
+    max_brake: float = Field(default=1.0, ge=0, le=1)
+    pi_kp: float = Field(default=0.5, ge=0, description="throttle per m/s of speed error")
+    pi_ki: float = Field(default=0.2, ge=0, description="throttle per m of integrated speed error")
+    pi_integral_max: float = Field(default=0.3, ge=0, description="bound on the integral term's contribution")
+    pi_ff_speed_mps: float = Field(
+        default=90.0, gt=0, description="feed-forward throttle = v_ref / this (≈ the car's top speed)"
+    )
+    pi_brake_gain: float = Field(default=1.0, gt=0, description="brake per unit of negative control effort")
+    # --- fail-safe
+    stale_after_ms: float = Field(default=100.0, gt=0, description="a prediction older than this is not followed")
+    telemetry_stale_after_ms: float = Field(default=250.0, gt=0, description="speed older than this is unknown")
+    age_reference: Literal["capture", "receive"] = Field(
+        default="capture",
+        description="capture: age = now - frame capture (one host, shared monotonic clock); "
+        "receive: age = now - arrival here (processes on different machines)",
+    )
+    safe_brake: float = Field(default=0.5, ge=0, le=1, description="brake of the safe command (steer 0, throttle 0)")
+    watch_server: bool = Field(default=True, description="require a live server (liveliness) to steer")
+    # --- loop
+    tick_hz: float = Field(
+        default=60.0, ge=1, le=1000, description="a command is sent on every prediction and at least this often"
+    )
+    status_interval_s: float = Field(default=5.0, ge=0, description="seconds between status lines; 0 = none")
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+
+    @field_validator("car")
+    @classmethod
+    def _car(cls, v: str) -> str:
+        return keys.check_car_id(v)
+
+    @model_validator(mode="after")
+    def _lookahead(self) -> ControllerSettings:
+        if self.max_lookahead_m < self.min_lookahead_m:
+            raise ValueError(f"max_lookahead_m {self.max_lookahead_m} < min_lookahead_m {self.min_lookahead_m}")
+        return self
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # first wins: flags (init) > environment > file > defaults
+        return (init_settings, env_settings, _FileSource(settings_cls))
+
+
+class _FileSource(PydanticBaseSettingsSource):
+    """Values from the config file named by ``load_settings(config_file=...)``."""
+
+    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:  # pragma: no cover - unused
+        return None, field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        path = _CONFIG_FILE.get()
+        return read_config_file(path) if path is not None else {}
+
+
+def read_config_file(path: Path) -> dict[str, Any]:
+    """A TOML or JSON file; a ``[controller]`` table is used if present (one file may hold every role)."""
+    if not path.is_file():
+        raise UsageError(f"config file {path} does not exist")
+    text = path.read_text()
+    is_json = path.suffix.lower() == ".json"
+    try:
+        data = json.loads(text) if is_json else tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise UsageError(f"config file {path} is not valid {'JSON' if is_json else 'TOML'}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise UsageError(f"config file {path} must hold a table/object of settings")
+    section = data.get("controller", data)
+    if not isinstance(section, dict):
+        raise UsageError(f"config file {path}: [controller] must be a table")
+    return section
+
+
+def load_settings(config_file: str | Path | None = None, **flags: Any) -> ControllerSettings:
+    """Merge the sources; ``flags`` holds only the options the user actually gave (None = not given)."""
+    given = {k: v for k, v in flags.items() if v is not None}
+    token = _CONFIG_FILE.set(Path(config_file) if config_file else None)
+    try:
+        return ControllerSettings(**given)
+    except ValueError as exc:
+        raise UsageError(f"invalid controller configuration: {_short(exc)}") from exc
+    finally:
+        _CONFIG_FILE.reset(token)
+
+
+def _short(exc: ValueError) -> str:
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        parts = []
+        for e in errors():
+            loc = ".".join(str(p) for p in e.get("loc", ())) or "settings"
+            parts.append(f"{loc}: {e.get('msg', '')}")
+        return "; ".join(parts)
+    return str(exc)

@@ -1,0 +1,57 @@
+"""When the controller must not follow the prediction: the rules, as a pure function of its inputs.
+
+Checked in order, the first that holds names the reason of a safe command (steer 0, throttle 0,
+brake ``safe_brake``):
+1. no server alive (liveliness) — only if the server is watched;
+2. no prediction yet since start or since the server was lost (so it never steers first);
+3. the prediction is older than ``stale_after_ms`` (age from frame capture on one host, or from
+   arrival here across machines, see ``age_reference``);
+4. no telemetry yet, or telemetry older than ``telemetry_stale_after_ms`` (speed unknown).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class FailSafeRules:
+    stale_after_ms: float = 100.0
+    telemetry_stale_after_ms: float = 250.0
+    watch_server: bool = True
+    age_reference: str = "capture"  # or "receive"
+
+    @classmethod
+    def from_settings(cls, s) -> FailSafeRules:  # s: controller.config.ControllerSettings
+        return cls(s.stale_after_ms, s.telemetry_stale_after_ms, s.watch_server, s.age_reference)
+
+    def prediction_age_ms(self, now_ns: int, capture_ns: int, received_ns: int) -> float:
+        ref = capture_ns if self.age_reference == "capture" else received_ns
+        return (now_ns - ref) / 1e6
+
+    def prediction_deadline_ns(self, capture_ns: int, received_ns: int) -> int:
+        """When the current prediction turns stale (the loop wakes up exactly then)."""
+        ref = capture_ns if self.age_reference == "capture" else received_ns
+        return ref + int(self.stale_after_ms * 1e6) + 1
+
+    def reason(
+        self,
+        now_ns: int,
+        servers_alive: int,
+        prediction: tuple[int, int] | None,
+        telemetry_received_ns: int | None,
+    ) -> str | None:
+        """None = follow the prediction; else why not. ``prediction`` = (capture_ns, received_ns)."""
+        if self.watch_server and servers_alive <= 0:
+            return "no inference server alive"
+        if prediction is None:
+            return "waiting for the first prediction"
+        age = self.prediction_age_ms(now_ns, *prediction)
+        if age > self.stale_after_ms:
+            return f"prediction stale ({age:.0f} ms > {self.stale_after_ms:g} ms)"
+        if telemetry_received_ns is None:
+            return "waiting for telemetry"
+        t_age = (now_ns - telemetry_received_ns) / 1e6
+        if t_age > self.telemetry_stale_after_ms:
+            return f"telemetry stale ({t_age:.0f} ms)"
+        return None

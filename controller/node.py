@@ -1,0 +1,325 @@
+"""The controller process: predictions + telemetry in (Zenoh, latest-only), commands out.
+
+When a command goes out: on every new prediction (lowest latency) and, between predictions, at
+least ``tick_hz`` times a second — re-pursuing the latest prediction with the longer dead-reckoned
+latency — so the agent sees a steady stream and a stale prediction is caught at once. The loop
+also wakes exactly when the current prediction turns stale and when the last server's liveliness
+token goes away, so the first safe command follows within a millisecond or two, not a tick.
+
+Timing carried by each command (all ``time.monotonic_ns``):
+* ``timing.controller_ms`` = command sent − the prediction's arrival here (this process's clock);
+* ``timing.total_ms`` = command sent − frame capture (the agent's clock: meaningful only when all
+  processes share one host, as in the demo; across machines only the per-stage numbers are);
+* the server's stages (transport, queue, preprocess, model) are copied from the prediction.
+The first command that carries a new ``source_frame_id`` is the one that measures that frame's
+latency; later ones re-issue the same prediction.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.config import ControllerSettings
+from controller.ego_motion import YawRateEstimator
+from controller.failsafe import FailSafeRules
+from controller.pure_pursuit_control import PursuitParams, control
+from controller.speed_law import BangBang, PiSpeed, SpeedLaw
+from protocol import keys
+from protocol.messages import Command, Prediction, Telemetry, Timing
+
+log = logging.getLogger("deepracing.controller")
+
+
+def make_speed_law(s: ControllerSettings) -> SpeedLaw:
+    if s.speed_law == "pi":
+        return PiSpeed(
+            kp=s.pi_kp,
+            ki=s.pi_ki,
+            integral_max=s.pi_integral_max,
+            ff_speed_mps=s.pi_ff_speed_mps,
+            brake_gain=s.pi_brake_gain,
+            max_throttle=s.max_throttle,
+            max_brake=s.max_brake,
+        )
+    return BangBang(max_throttle=s.max_throttle, max_brake=s.max_brake)
+
+
+@dataclass
+class _PredictionIn:
+    msg: Prediction
+    points: np.ndarray
+    received_ns: int
+
+
+@dataclass
+class Stats:
+    commands: int = 0
+    safe: int = 0
+    predictions: int = 0
+    telemetry: int = 0
+    bad_messages: int = 0
+    stale: int = 0
+    no_server: int = 0
+    waiting: int = 0
+
+
+class ControllerNode:
+    """Owns the subscriptions, the fail-safe rules and the control loop of one car."""
+
+    def __init__(self, settings: ControllerSettings, session):
+        self.s = settings
+        self.session = session
+        self.params = PursuitParams.from_settings(settings)
+        self.rules = FailSafeRules.from_settings(settings)
+        self.speed_law = make_speed_law(settings)
+        self.yaw = YawRateEstimator()
+        self.stats = Stats()
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._pred: _PredictionIn | None = None
+        self._new_pred = False
+        self._telemetry: Telemetry | None = None
+        self._telemetry_ns: int | None = None
+        self._servers: set[str] = set()
+        self._threads: list[threading.Thread] = []
+        self._entities: list[object] = []
+        self._pub = None
+        self._sequence = 0
+        self._controller_ms: deque[float] = deque(maxlen=2000)
+
+    # ------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        import zenoh
+
+        car = self.s.car
+        self._pub = self.session.declare_publisher(keys.command(car), express=True)
+        pred_sub = self.session.declare_subscriber(keys.prediction(car), zenoh.handlers.RingChannel(1))
+        tel_sub = self.session.declare_subscriber(keys.telemetry(car), zenoh.handlers.RingChannel(1))
+        live_sub = self.session.liveliness().declare_subscriber(
+            keys.alive_pattern("server"), self._on_server_liveliness, history=True
+        )
+        token = self.session.liveliness().declare_token(keys.alive("controller", car))
+        self._entities = [token, live_sub, pred_sub, tel_sub, self._pub]
+        for name, handler, fn in (
+            ("predictions", pred_sub.handler, self._on_prediction),
+            ("telemetry", tel_sub.handler, self._on_telemetry),
+        ):
+            th = threading.Thread(target=self._read, args=(handler, fn), name=f"deepracing-ctl-{name}", daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def close(self) -> None:
+        """Send a last safe command, then undeclare everything (the reader threads end with their channels)."""
+        with contextlib.suppress(Exception):
+            self._publish(self._safe("controller stopping"))
+        for ent in reversed(self._entities):
+            with contextlib.suppress(Exception):  # the session may already be closing
+                ent.undeclare()
+        for th in self._threads:
+            th.join(timeout=2)
+        self._entities.clear()
+
+    # ------------------------------------------------------------ inputs
+    @staticmethod
+    def _read(handler, fn) -> None:
+        """Block on a latest-only channel; the channel closing (undeclare) ends the thread."""
+        while True:
+            try:
+                sample = handler.recv()
+            except Exception:
+                return
+            fn(sample.payload.to_bytes())
+
+    def _on_prediction(self, payload: bytes) -> None:
+        now = time.monotonic_ns()
+        try:
+            msg = Prediction.from_bytes(payload)
+            pts = np.asarray(msg.control_points, dtype=np.float64)
+        except ValueError as exc:
+            self.stats.bad_messages += 1
+            log.warning("ignoring a malformed prediction: %s", str(exc).splitlines()[0])
+            return
+        with self._lock:
+            self._pred = _PredictionIn(msg, pts, now)
+            self._new_pred = True
+            self.stats.predictions += 1
+        self._wake.set()
+
+    def _on_telemetry(self, payload: bytes) -> None:
+        now = time.monotonic_ns()
+        try:
+            msg = Telemetry.from_bytes(payload)
+        except ValueError as exc:
+            self.stats.bad_messages += 1
+            log.warning("ignoring malformed telemetry: %s", str(exc).splitlines()[0])
+            return
+        with self._lock:
+            self.yaw.update(msg)
+            self._telemetry, self._telemetry_ns = msg, now
+            self.stats.telemetry += 1
+
+    def _on_server_liveliness(self, sample) -> None:
+        import zenoh
+
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._servers.add(key)
+                log.info("server alive: %s", key)
+            else:
+                self._servers.discard(key)
+                log.warning("server gone: %s", key)
+                if not self._servers:
+                    self._pred = None  # never follow a prediction from before the loss
+        self._wake.set()
+
+    # ------------------------------------------------------------ loop
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> int:
+        period_ns = int(1e9 / self.s.tick_hz)
+        last_pub = 0
+        last_reason: str | None = "start"
+        last_control_ns: int | None = None
+        t_start = time.monotonic()
+        next_status = t_start + self.s.status_interval_s
+        last_status = (t_start, 0, 0)
+        while not stop.is_set():
+            now = time.monotonic_ns()
+            with self._lock:
+                pred = self._pred
+            wake_at = last_pub + period_ns
+            if pred is not None:
+                deadline = self.rules.prediction_deadline_ns(pred.msg.capture_time_ns, pred.received_ns)
+                if deadline > now:
+                    wake_at = min(wake_at, deadline)
+            self._wake.wait(max(0.0, (wake_at - now) / 1e9))
+            self._wake.clear()
+            if stop.is_set():
+                break
+            now = time.monotonic_ns()
+            with self._lock:
+                pred, new_pred = self._pred, self._new_pred
+                self._new_pred = False
+                tel, tel_ns, yaw_rate = self._telemetry, self._telemetry_ns, self.yaw.yaw_rate
+                servers = len(self._servers)
+            reason = self.rules.reason(
+                now, servers, None if pred is None else (pred.msg.capture_time_ns, pred.received_ns), tel_ns
+            )
+            due = now - last_pub >= period_ns
+            if not (new_pred or due or reason != last_reason):
+                continue
+            if reason is None:
+                assert pred is not None and tel is not None
+                dt = 0.0 if last_control_ns is None else (now - last_control_ns) / 1e9
+                cmd, received_ns = self._follow(pred, tel, yaw_rate, now, dt), pred.received_ns
+                last_control_ns = now
+            else:
+                if last_reason is None:
+                    log.warning("safe command: %s", reason)
+                self._count_safe(reason)
+                cmd, received_ns = self._safe(reason, pred), None
+                self.speed_law.reset()
+                last_control_ns = None
+            last_reason = reason
+            self._publish(cmd, received_ns)
+            last_pub = time.monotonic_ns()
+            if self.s.status_interval_s and time.monotonic() >= next_status:
+                last_status = self._status(last_status, servers)
+                next_status = time.monotonic() + self.s.status_interval_s
+            if duration_s is not None and time.monotonic() - t_start >= duration_s:
+                break
+        return 0
+
+    def _follow(self, pred: _PredictionIn, tel: Telemetry, yaw_rate: float, now: int, dt: float) -> Command:
+        msg = pred.msg
+        latency_s = 0.0
+        if self.s.compensate_latency:
+            ref = msg.capture_time_ns if self.s.age_reference == "capture" else pred.received_ns
+            latency_s = max(0.0, (now - ref) / 1e9)
+        c = control(pred.points, msg.horizon_s, tel.speed, self.params, self.speed_law, yaw_rate, latency_s, dt)
+        up = msg.timing  # the server's stages travel on; controller_ms and total_ms are stamped at send
+        return Command(
+            car_id=self.s.car,
+            sequence=0,
+            steer=c.steer,
+            throttle=c.throttle,
+            brake=c.brake,
+            source_frame_id=msg.frame_id,
+            capture_time_ns=msg.capture_time_ns,
+            timing=Timing(
+                transport_ms=up.transport_ms,
+                queue_ms=up.queue_ms,
+                preprocess_ms=up.preprocess_ms,
+                model_ms=up.model_ms,
+            ),
+        )
+
+    def _safe(self, reason: str, pred: _PredictionIn | None = None) -> Command:
+        return Command(
+            car_id=self.s.car,
+            sequence=0,
+            steer=0.0,
+            throttle=0.0,
+            brake=self.s.safe_brake,
+            safe=True,
+            reason=reason,
+            source_frame_id=None if pred is None else pred.msg.frame_id,
+            capture_time_ns=None if pred is None else pred.msg.capture_time_ns,
+        )
+
+    def _publish(self, cmd: Command, received_ns: int | None = None) -> None:
+        """Stamp sequence, send time and timing, then put; ``received_ns`` = the prediction's arrival."""
+        self._sequence += 1
+        cmd.sequence = self._sequence
+        cmd.publish_time_ns = time.monotonic_ns()
+        if received_ns is not None:
+            cmd.timing.controller_ms = (cmd.publish_time_ns - received_ns) / 1e6
+            self._controller_ms.append(cmd.timing.controller_ms)
+        if cmd.capture_time_ns is not None and self.s.age_reference == "capture":
+            cmd.timing.total_ms = (cmd.publish_time_ns - cmd.capture_time_ns) / 1e6
+        self._pub.put(cmd.to_bytes())
+        self.stats.commands += 1
+        if cmd.safe:
+            self.stats.safe += 1
+
+    def _count_safe(self, reason: str) -> None:
+        if reason.startswith("prediction stale"):
+            self.stats.stale += 1
+        elif reason.startswith("no inference server"):
+            self.stats.no_server += 1
+        else:
+            self.stats.waiting += 1
+
+    def _status(self, last: tuple[float, int, int], servers: int) -> tuple[float, int, int]:
+        t0, c0, p0 = last
+        t = time.monotonic()
+        st = self.stats
+        span = max(t - t0, 1e-9)
+        ms = np.array(self._controller_ms) if self._controller_ms else np.zeros(1)
+        log.info(
+            "car %s: %.1f cmd/s, %.1f pred/s, servers %d, safe %d (stale %d, no server %d, waiting %d), "
+            "controller p50 %.2f ms p99 %.2f ms",
+            self.s.car,
+            (st.commands - c0) / span,
+            (st.predictions - p0) / span,
+            servers,
+            st.safe,
+            st.stale,
+            st.no_server,
+            st.waiting,
+            float(np.percentile(ms, 50)),
+            float(np.percentile(ms, 99)),
+        )
+        return t, st.commands, st.predictions
+
+
+def open_session(settings: ControllerSettings):
+    import zenoh
+
+    return zenoh.open(zenoh.Config.from_json5(settings.zenoh.to_json5()))

@@ -1,0 +1,121 @@
+"""From predicted control points to steering, throttle and brake (pure functions; no I/O, no torch).
+
+Steps (the paper's §Pure Pursuit and §Implementation details):
+1. sample the Bézier curve uniformly in time (``samples`` points) and its velocity |B'(s)| / horizon;
+2. move the samples from the ego frame at capture time into the ego frame now (dead reckoning);
+3. keep only the part ahead of the car's current position, pick the sample whose distance is
+   closest to the lookahead γ·v (clamped);
+4. steering: pure pursuit arc through that point (protocol.pure_pursuit), normalised by full lock;
+5. reference speed: the curve's speed at the lookahead sample; the speed law turns it into pedals.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.ego_motion import dead_reckon
+from controller.speed_law import SpeedLaw
+from protocol import bezier, pure_pursuit
+
+
+@dataclass(frozen=True)
+class PursuitParams:
+    wheelbase_m: float = 3.6
+    gamma: float = 0.5
+    min_lookahead_m: float = 6.0
+    max_lookahead_m: float = 80.0
+    max_steer_rad: float = 0.35
+    samples: int = 60
+    speed_scale: float = 1.0
+
+    @classmethod
+    def from_settings(cls, s) -> PursuitParams:  # s: controller.config.ControllerSettings
+        return cls(
+            wheelbase_m=s.wheelbase_m,
+            gamma=s.gamma,
+            min_lookahead_m=s.min_lookahead_m,
+            max_lookahead_m=s.max_lookahead_m,
+            max_steer_rad=s.max_steer_rad,
+            samples=s.samples,
+            speed_scale=s.speed_scale,
+        )
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """What pure pursuit decided, before the speed law (kept for logs and tests)."""
+
+    steer: float  # −1..1, + = left
+    steering_angle_rad: float
+    lookahead_m: float
+    lookahead_point: tuple[float, float]  # ego frame now
+    lookahead_index: int
+    reference_speed: float  # m/s
+
+
+def lookahead_distance(speed: float, p: PursuitParams) -> float:
+    """γ·v clamped to [min, max]: short enough to hold the line when slow, long enough to be smooth fast."""
+    return float(min(p.max_lookahead_m, max(p.min_lookahead_m, p.gamma * max(speed, 0.0))))
+
+
+def sample_prediction(control_points: np.ndarray, horizon_s: float, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """(samples, 2) points and (samples,) speeds (m/s) at uniform curve parameters."""
+    P = np.asarray(control_points, dtype=np.float64)
+    pts = bezier.evaluate(P, samples)
+    speeds = np.linalg.norm(bezier.derivative_seconds(P, samples, horizon_s), axis=-1)
+    return pts, speeds
+
+
+def track(
+    control_points: np.ndarray,
+    horizon_s: float,
+    speed: float,
+    params: PursuitParams,
+    yaw_rate: float = 0.0,
+    latency_s: float = 0.0,
+) -> Tracking:
+    """Pure pursuit on a predicted curve, compensating ``latency_s`` of ego motion since capture."""
+    pts, speeds = sample_prediction(control_points, horizon_s, params.samples)
+    if latency_s > 0.0:
+        pts = dead_reckon(pts, speed, yaw_rate, latency_s)
+    # the car is somewhere along the curve now: pursue only what lies from there on
+    start = int(np.argmin(np.hypot(pts[:, 0], pts[:, 1])))
+    ahead = pts[start:]
+    la = lookahead_distance(speed, params)
+    idx = start + pure_pursuit.select_lookahead(ahead, la)
+    delta = pure_pursuit.steering_angle(pts[idx], params.wheelbase_m)
+    steer = float(np.clip(delta / params.max_steer_rad, -1.0, 1.0))
+    return Tracking(
+        steer=steer,
+        steering_angle_rad=delta,
+        lookahead_m=la,
+        lookahead_point=(float(pts[idx, 0]), float(pts[idx, 1])),
+        lookahead_index=idx,
+        reference_speed=float(speeds[idx] * params.speed_scale),
+    )
+
+
+@dataclass(frozen=True)
+class Control:
+    steer: float
+    throttle: float
+    brake: float
+    tracking: Tracking
+
+
+def control(
+    control_points: np.ndarray,
+    horizon_s: float,
+    speed: float,
+    params: PursuitParams,
+    speed_law: SpeedLaw,
+    yaw_rate: float = 0.0,
+    latency_s: float = 0.0,
+    dt: float = 0.0,
+) -> Control:
+    """Steering from :func:`track`, pedals from the speed law on the reference speed at the lookahead."""
+    tr = track(control_points, horizon_s, speed, params, yaw_rate, latency_s)
+    throttle, brake = speed_law(speed, tr.reference_speed, dt)
+    return Control(steer=tr.steer, throttle=float(throttle), brake=float(brake), tracking=tr)

@@ -1,0 +1,211 @@
+"""The controller's math: pure pursuit on predicted curves, dead reckoning, yaw rate, speed laws, fail-safe rules."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from controller.ego_motion import YawRateEstimator, arc_displacement, dead_reckon
+from controller.failsafe import FailSafeRules
+from controller.pure_pursuit_control import PursuitParams, control, lookahead_distance, sample_prediction, track
+from controller.speed_law import BangBang, PiSpeed
+from protocol import bezier
+from protocol.messages import Telemetry, Vec3
+
+P = PursuitParams()
+speeds = st.floats(0.0, 90.0)
+horizons = st.floats(0.5, 3.0)
+
+
+def straight(length: float, n: int = 7) -> np.ndarray:
+    """Control points evenly along the x axis: constant speed length / horizon, no curvature."""
+    return np.stack([np.linspace(0.0, length, n + 1), np.zeros(n + 1)], axis=-1)
+
+
+def arc(radius: float, length: float, n: int = 7, left: bool = True) -> np.ndarray:
+    """Least-squares Bézier of a circular arc through the car, turning left (or right)."""
+    s = np.linspace(0.0, length, 200)
+    pts = np.stack([radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))], axis=-1)
+    if not left:
+        pts[:, 1] *= -1
+    return bezier.fit(pts, n)
+
+
+@given(st.floats(5.0, 200.0), horizons, speeds, st.floats(0.0, 0.1))
+def test_straight_curve_gives_zero_steer(length, horizon, speed, latency):
+    tr = track(straight(length), horizon, speed, P, yaw_rate=0.0, latency_s=latency)
+    assert abs(tr.steer) < 1e-9
+    assert tr.reference_speed == pytest.approx(length / horizon, rel=1e-9)
+
+
+@given(st.floats(30.0, 2000.0), st.floats(20.0, 150.0), speeds)
+def test_left_curve_steers_left_right_curve_mirrors(radius, length, speed):
+    assume(length < math.pi * radius)  # less than a half circle: the lookahead point is ahead and to the side
+    left = track(arc(radius, length), 2.0, speed, P)
+    right = track(arc(radius, length, left=False), 2.0, speed, P)
+    assert left.steer > 0
+    assert right.steer == pytest.approx(-left.steer, abs=1e-12)
+    assert left.lookahead_point[1] > 0
+
+
+def test_pure_pursuit_steering_matches_the_arc_geometry():
+    # on a circle of radius R, the arc through the car and any point of that circle has curvature 1/R
+    R = 100.0
+    tr = track(arc(R, 80.0), 2.0, 40.0, P)
+    assert tr.steering_angle_rad == pytest.approx(math.atan(P.wheelbase_m / R), rel=2e-3)
+    assert tr.steer == pytest.approx(tr.steering_angle_rad / P.max_steer_rad)
+
+
+@given(st.floats(0.0, 300.0))
+def test_lookahead_is_gamma_times_speed_clamped(speed):
+    la = lookahead_distance(speed, P)
+    assert la == pytest.approx(min(P.max_lookahead_m, max(P.min_lookahead_m, P.gamma * speed)))
+
+
+@given(st.floats(20.0, 200.0), horizons, speeds)
+def test_lookahead_point_is_the_sample_nearest_the_lookahead_distance(length, horizon, speed):
+    tr = track(straight(length), horizon, speed, P)
+    pts, _ = sample_prediction(straight(length), horizon, P.samples)
+    d = np.hypot(pts[:, 0], pts[:, 1])
+    assert abs(d[tr.lookahead_index] - tr.lookahead_m) == pytest.approx(np.abs(d - tr.lookahead_m).min())
+
+
+@given(st.floats(20.0, 200.0), horizons, st.floats(0.0, 90.0), st.floats(0.01, 1.0))
+def test_bang_bang_brakes_when_faster_than_reference(length, horizon, speed, margin):
+    ref = length / horizon
+    law = BangBang(max_throttle=1.0, max_brake=0.8)
+    slow = control(straight(length), horizon, max(0.0, ref * (1 - margin)), P, law)
+    fast = control(straight(length), horizon, ref * (1 + margin), P, law)
+    assert (slow.throttle, slow.brake) == (1.0, 0.0)
+    assert (fast.throttle, fast.brake) == (0.0, 0.8)
+
+
+def test_reference_speed_follows_the_curve_derivative_at_the_lookahead():
+    # a braking trajectory: fast at first, slow later; lookahead picks the speed at that point
+    t = bezier.uniform_t(200)
+    horizon = 2.0
+    x = 60.0 * horizon * t - 10.0 * horizon * t**2  # v(t) = 60 - 20 t (per second of the horizon)
+    cp = bezier.fit(np.stack([x, np.zeros_like(x)], -1), 7)
+    tr = track(cp, horizon, 50.0, P)  # lookahead 25 m
+    s = np.roots(  # solve x(s) = lookahead x on the known profile
+        [-10.0 * horizon, 60.0 * horizon, -tr.lookahead_point[0]]
+    ).real.min()
+    assert tr.reference_speed == pytest.approx(60.0 - 20.0 * s, rel=1e-3)
+
+
+@given(st.floats(1.0, 90.0), st.floats(0.0, 0.2), st.floats(5.0, 100.0))
+def test_latency_compensation_measures_lookahead_from_where_the_car_is_now(speed, latency, length):
+    # the car has driven speed·latency along the predicted straight line since the frame
+    cp = straight(length + 200.0)
+    tr = track(cp, 4.0, speed, P, latency_s=latency)
+    moved = speed * latency
+    pts, _ = sample_prediction(cp, 4.0, P.samples)
+    spacing = (length + 200.0) / (P.samples - 1)
+    assert tr.lookahead_point[0] == pytest.approx(pts[tr.lookahead_index, 0] - moved)
+    assert abs(tr.lookahead_point[0] - tr.lookahead_m) <= spacing / 2 + 1e-9
+
+
+@settings(max_examples=60)
+@given(st.floats(5.0, 80.0), st.floats(30.0, 500.0), st.floats(0.0, 0.3), st.floats(0.0, 60.0), st.booleans())
+def test_dead_reckoning_keeps_a_circle_on_itself(speed, radius, dt, s, left):
+    # a car on a circle at constant speed: the point s metres ahead becomes the point s - v·dt ahead
+    sign = 1.0 if left else -1.0
+
+    def p(arc_len: float) -> np.ndarray:
+        a = arc_len / radius
+        return np.array([[radius * math.sin(a), sign * radius * (1 - math.cos(a))]])
+
+    got = dead_reckon(p(s), speed, sign * speed / radius, dt)
+    np.testing.assert_allclose(got, p(s - speed * dt), atol=1e-9 * (1 + radius))
+
+
+@given(st.floats(0.0, 90.0), st.floats(-1e-7, 1e-7), st.floats(0.0, 0.5))
+def test_arc_displacement_is_continuous_at_zero_yaw_rate(speed, yaw_rate, dt):
+    dx, dy, th = arc_displacement(speed, yaw_rate, dt)
+    assert dx == pytest.approx(speed * dt, abs=1e-9)
+    assert abs(dy) < 1e-6 and abs(th) < 1e-6
+
+
+def _telemetry(theta: float, t: float, mirror: bool = False) -> Telemetry:
+    # heading θ in the ground plane (x, z); left = d forward / dθ; right = −left
+    z = -1.0 if mirror else 1.0
+    fwd = Vec3(x=math.cos(theta), y=0.0, z=z * math.sin(theta))
+    right = Vec3(x=math.sin(theta), y=0.0, z=-z * math.cos(theta))
+    return Telemetry(receive_time_ns=int(t * 1e9), session_time=t, forward=fwd, right=right, speed=40.0)
+
+
+@given(st.floats(-2.0, 2.0), st.booleans())
+def test_yaw_rate_estimate_has_the_left_positive_sign_in_either_world_handedness(rate, mirror):
+    est = YawRateEstimator(smoothing=0.0)
+    for k in range(10):
+        t = k / 60.0
+        got = est.update(_telemetry(rate * t, t, mirror))
+    assert got == pytest.approx(rate, abs=1e-9)
+
+
+def test_yaw_rate_resets_after_a_gap():
+    est = YawRateEstimator(smoothing=0.0)
+    est.update(_telemetry(0.0, 0.0))
+    assert est.update(_telemetry(0.1, 1 / 60)) > 0
+    assert est.update(_telemetry(0.5, 5.0)) == 0.0
+
+
+def _plant(law, v_ref: float, seconds: float = 30.0, dt: float = 0.01) -> tuple[float, list[float]]:
+    """A crude car: a = 12·throttle − 40·brake − 0.0015·v² (top speed ≈ 90 m/s)."""
+    v, hist = 0.0, []
+    for _ in range(int(seconds / dt)):
+        thr, brk = law(v, v_ref, dt)
+        assert not (thr > 0 and brk > 0)
+        v = max(0.0, v + dt * (12 * thr - 40 * brk - 0.0015 * v * v))
+        hist.append(v)
+    return v, hist
+
+
+@pytest.mark.parametrize("v_ref", [20.0, 50.0, 80.0])
+def test_both_speed_laws_reach_the_reference_and_pi_holds_it_smoothly(v_ref):
+    v, hist = _plant(PiSpeed(), v_ref)
+    assert v == pytest.approx(v_ref, abs=0.5)
+    tail = np.array(hist[-500:])
+    assert tail.std() < 0.3
+    v_bb, _ = _plant(BangBang(), v_ref)
+    assert v_bb == pytest.approx(v_ref, abs=1.0)
+
+
+def test_pi_integral_is_bounded_and_reset():
+    law = PiSpeed(ki=0.2, integral_max=0.3)
+    for _ in range(1000):
+        law(0.0, 80.0, 0.05)  # saturated: no wind-up
+    assert abs(law.ki * law.integral) <= 0.3 + 1e-12
+    law.reset()
+    assert law.integral == 0.0
+    thr, brk = law(80.0, 40.0, 0.01)  # much too fast → brake, no throttle
+    assert thr == 0.0 and brk > 0
+
+
+R = FailSafeRules(stale_after_ms=100.0, telemetry_stale_after_ms=250.0)
+MS = 1_000_000
+
+
+@given(st.integers(0, 10**6), st.floats(0.0, 99.0), st.floats(100.5, 10_000.0))
+def test_failsafe_staleness_threshold(start_ms, fresh_age, stale_age):
+    cap = start_ms * MS
+    assert R.reason(cap + int(fresh_age * MS), 1, (cap, cap), cap) is None
+    why = R.reason(cap + int(stale_age * MS), 1, (cap, cap), cap + int(stale_age * MS))
+    assert why is not None and why.startswith("prediction stale")
+    assert R.prediction_deadline_ns(cap, cap) == cap + 100 * MS + 1
+
+
+def test_failsafe_reasons_in_order():
+    now = 10_000 * MS
+    assert R.reason(now, 0, (now, now), now) == "no inference server alive"
+    assert R.reason(now, 1, None, now) == "waiting for the first prediction"
+    assert R.reason(now, 1, (now, now), None) == "waiting for telemetry"
+    assert R.reason(now, 1, (now, now), now - 300 * MS).startswith("telemetry stale")
+    assert FailSafeRules(watch_server=False).reason(now, 0, (now, now), now) is None
+    # across machines: age from arrival here, whatever the remote capture clock says
+    remote = FailSafeRules(age_reference="receive")
+    assert remote.reason(now, 1, (123, now - 50 * MS), now) is None

@@ -1,0 +1,270 @@
+"""The controller as a real process on real Zenoh (loopback): commands, fail-safe timing, resume, shutdown.
+
+Topology: this test process is a Zenoh router on a free loopback port; the controller
+(``deepracing controller --connect ...``) and a prediction source process (prediction_source.py,
+the server's wire behaviour: liveliness token + Prediction JSON) connect to it. The test publishes
+telemetry, subscribes the commands, and kills / freezes / restarts the source.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from protocol import keys  # noqa: E402
+from protocol.messages import Command, Prediction, Telemetry, Vec3  # noqa: E402
+
+BIN = Path(sys.executable).parent
+SOURCE = Path(__file__).resolve().parent / "prediction_source.py"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(pred, timeout: float, step: float = 0.005):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        got = pred()
+        if got:
+            return got
+        time.sleep(step)
+    return pred()
+
+
+class Loop:
+    """The router, the telemetry feed and the command log of one test."""
+
+    def __init__(self):
+        self.car = "t" + uuid.uuid4().hex[:10]
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        cfg = {
+            "mode": "router",
+            "scouting": {"multicast": {"enabled": False}},
+            "listen": {"endpoints": [self.endpoint]},
+        }
+        self.session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
+        self.lock = threading.Lock()
+        self.commands: list[tuple[int, Command]] = []
+        self.predictions: list[tuple[int, int]] = []  # (arrival here, capture)
+        self._subs = [
+            self.session.declare_subscriber(keys.command(self.car), self._on_command),
+            self.session.declare_subscriber(keys.prediction(self.car), self._on_prediction),
+        ]
+        self.procs: list[subprocess.Popen] = []
+        self.speed = 30.0
+        self._stop = threading.Event()
+        self._tel = threading.Thread(target=self._telemetry, daemon=True)
+        self._tel.start()
+
+    def _on_command(self, sample) -> None:
+        now = time.monotonic_ns()
+        cmd = Command.from_bytes(sample.payload.to_bytes())
+        with self.lock:
+            self.commands.append((now, cmd))
+
+    def _on_prediction(self, sample) -> None:
+        now = time.monotonic_ns()
+        p = Prediction.from_bytes(sample.payload.to_bytes())
+        with self.lock:
+            self.predictions.append((now, p.capture_time_ns))
+
+    def _telemetry(self) -> None:
+        pub = self.session.declare_publisher(keys.telemetry(self.car))
+        t0, k = time.monotonic(), 0
+        while not self._stop.is_set() and k < 60 * 300:
+            t = time.monotonic() - t0
+            msg = Telemetry(
+                car_id=self.car,
+                receive_time_ns=time.monotonic_ns(),
+                session_time=t,
+                speed=self.speed,
+                velocity=Vec3(z=self.speed),
+            )
+            pub.put(msg.to_bytes())
+            k += 1
+            time.sleep(1 / 60)
+        pub.undeclare()
+
+    def since(self, t_ns: int) -> list[tuple[int, Command]]:
+        with self.lock:
+            return [c for c in self.commands if c[0] >= t_ns]
+
+    def start_controller(self, *extra: str) -> subprocess.Popen:
+        cmd = [str(BIN / "deepracing"), "controller", "--car", self.car, "--connect", self.endpoint]
+        cmd += ["--status-interval", "1", *extra]
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.procs.append(p)
+        assert wait_for(lambda: self.commands, 20.0), "controller sent nothing within 20 s"
+        return p
+
+    def start_source(self, *extra: str, name: str = "fake") -> subprocess.Popen:
+        cmd = [sys.executable, str(SOURCE), "--connect", self.endpoint, "--car", self.car, "--name", name, *extra]
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.procs.append(p)
+        ready, _, _ = select.select([p.stdout], [], [], 20.0)
+        assert ready and p.stdout.readline().strip() == "ready", "prediction source did not start"
+        return p
+
+    def close(self) -> None:
+        self._stop.set()
+        self._tel.join(timeout=2)
+        for p in self.procs:
+            if p.poll() is None:
+                with_cont(p)
+                p.kill()
+            p.wait(timeout=10)
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def with_cont(p: subprocess.Popen) -> None:
+    """A SIGSTOPped process must be continued before it can handle anything but SIGKILL."""
+    if p.poll() is None:
+        os.kill(p.pid, signal.SIGCONT)
+
+
+@pytest.fixture
+def loop():
+    lp = Loop()
+    yield lp
+    lp.close()
+
+
+def first_normal(lp: Loop, t_ns: int, timeout: float = 10.0):
+    return wait_for(lambda: next((c for c in lp.since(t_ns) if not c[1].safe), None), timeout)
+
+
+def first_safe(lp: Loop, t_ns: int, timeout: float = 5.0):
+    return wait_for(lambda: next((c for c in lp.since(t_ns) if c[1].safe), None), timeout, step=0.001)
+
+
+@pytest.mark.timeout(120)
+def test_safe_until_ready_then_follows_then_fails_safe_on_server_kill_and_resumes(loop):
+    loop.start_controller()
+    # 1. nothing alive: safe commands only, never a steer
+    time.sleep(0.3)
+    early = loop.since(0)
+    assert early and all(c.safe and c.steer == 0.0 and c.throttle == 0.0 and c.brake > 0 for _, c in early)
+    assert {c.reason for _, c in early} == {"no inference server alive"}
+
+    # 2. a server is alive but has not predicted yet: still safe, and says why
+    t_alive = time.monotonic_ns()
+    src = loop.start_source("--delay", "0.6")
+    assert wait_for(lambda: any(c.reason == "waiting for the first prediction" for _, c in loop.since(t_alive)), 5.0)
+    t_first_pred = wait_for(lambda: loop.predictions and loop.predictions[0][0], 10.0)
+    assert all(c.safe and c.steer == 0.0 for ts, c in loop.since(0) if ts < t_first_pred)
+
+    # 3. predictions of a left curve: the car steers left, at ≥ 60 Hz, with the timing stamped
+    got = first_normal(loop, t_first_pred)
+    assert got, "no normal command after the first prediction"
+    time.sleep(1.0)
+    t1 = time.monotonic_ns()
+    time.sleep(1.0)
+    window = [c for ts, c in loop.since(t1)]
+    normal = [c for c in window if not c.safe]
+    assert len(window) >= 55, f"only {len(window)} commands in 1 s"
+    assert len(normal) >= 0.9 * len(window)
+    assert all(c.steer > 0 for c in normal)
+    assert all(c.source_frame_id is not None and c.capture_time_ns is not None for c in normal)
+    assert all(0 < c.timing.total_ms < 200 and 0 <= c.timing.controller_ms < 200 for c in normal)
+    assert all(c.timing.total_ms == pytest.approx((c.publish_time_ns - c.capture_time_ns) / 1e6) for c in normal)
+    seqs = [c.sequence for c in window]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+    # 4. kill the server mid-run: safe commands within 100 ms
+    t_kill = time.monotonic_ns()
+    src.kill()
+    got = first_safe(loop, t_kill)
+    assert got, "no safe command after the server was killed"
+    ts, cmd = got
+    dt_ms = (ts - t_kill) / 1e6
+    print(f"server killed → first safe command after {dt_ms:.1f} ms ({cmd.reason})")
+    assert dt_ms <= 100.0, f"safe command after {dt_ms:.1f} ms"
+    assert cmd.steer == 0.0 and cmd.throttle == 0.0
+    src.wait(timeout=10)
+    time.sleep(0.3)
+    assert all(c.safe for _, c in loop.since(ts))
+
+    # 5. a server returns: normal commands resume (and only after its first prediction)
+    t_back = time.monotonic_ns()
+    loop.start_source(name="fake2")
+    got = first_normal(loop, t_back, 15.0)
+    assert got, "commands did not resume after a server came back"
+    with loop.lock:
+        first_pred_back = next(p for p in loop.predictions if p[0] >= t_back)
+    assert got[0] >= first_pred_back[0] and got[1].steer > 0
+
+
+@pytest.mark.timeout(120)
+def test_hung_server_goes_stale_within_the_limit_and_recovers(loop):
+    loop.start_controller("--stale-ms", "100")
+    src = loop.start_source("--pipeline-ms", "10")
+    assert first_normal(loop, 0, 15.0)
+    time.sleep(0.5)
+    # freeze the server: its liveliness token lingers, only the predictions stop
+    os.kill(src.pid, signal.SIGSTOP)
+    t_stop = time.monotonic_ns()
+    time.sleep(0.05)
+    with loop.lock:
+        last_arrival, last_capture = loop.predictions[-1]
+    got = first_safe(loop, t_stop)
+    os.kill(src.pid, signal.SIGCONT)
+    assert got, "no safe command while predictions stopped"
+    ts, cmd = got
+    assert cmd.reason.startswith("prediction stale"), cmd.reason
+    from_arrival = (ts - last_arrival) / 1e6
+    from_capture = (ts - last_capture) / 1e6
+    print(
+        f"predictions stopped → first safe command {from_arrival:.1f} ms after the last one ({from_capture:.1f} ms age)"
+    )
+    assert 100.0 <= from_capture <= 125.0
+    assert from_arrival <= 100.0
+    # the first normal command after the freeze follows a prediction sent after it
+    got = first_normal(loop, ts, 10.0)
+    assert got, "commands did not resume after the server continued"
+
+
+@pytest.mark.timeout(60)
+def test_sigterm_sends_a_last_safe_command_and_exits_cleanly(loop):
+    p = loop.start_controller("--no-watch-server")
+    loop.start_source()
+    assert first_normal(loop, 0, 15.0)
+    time.sleep(1.2)  # one status line (--status-interval 1)
+    live = loop.session.liveliness().get(keys.alive("controller", loop.car))
+    assert any(r.ok is not None for r in live)
+    t = time.monotonic_ns()
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=10)
+    assert p.returncode == 0, err
+    last = loop.since(t)[-1][1]
+    assert last.safe and last.reason == "controller stopping"
+    assert "stopped after" in out
+    assert "cmd/s" in err  # the status line
+    time.sleep(0.2)
+    assert not [r for r in loop.session.liveliness().get(keys.alive("controller", loop.car)) if r.ok is not None]
+
+
+def test_controller_never_imports_torch():
+    code = (
+        "import sys, controller.node, controller.cli, controller.pure_pursuit_control, controller.config; "
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
