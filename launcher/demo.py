@@ -1,0 +1,553 @@
+"""``deepracing demo``: the whole loop on one machine, each role its own process, joined by Zenoh on loopback.
+
+    simulator ──screen (shm)──▶ agent ──frames──▶ server ──predictions──▶ controller
+        ▲                         │  ◀──────────────── commands ─────────────────┘
+        └──── virtual joystick ◀──┘            (all Zenoh traffic through the demo's router)
+
+The demo process itself opens a Zenoh session in mode "router", listening on a free TCP port on
+127.0.0.1; every role connects to it (peer mode, scouting off), so any role can be killed and
+restarted without taking the others' links down. It waits for readiness (the server's, agent's
+and controller's liveliness tokens), shows live progress (lap, speed, boundary failures, loop
+rate, latency percentiles), prints a short report and tears everything down — on Ctrl-C too:
+children get SIGINT, then SIGKILL after a grace period, die with the demo (PR_SET_PDEATHSIG) and
+leave no shared memory behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROLES = ("sim", "server", "agent", "controller")
+PAPER_LOOP_MS = 61.0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="run the whole loop locally: simulator + agent + server + controller, with live progress",
+        description="Starts the simulator (joystick driver), the capture agent, the inference server (shipped "
+        "checkpoint) and the controller as separate processes on loopback, drives --laps laps of the "
+        "built-in circuit from the model's predictions and reports lap times, boundary failures and latency.",
+    )
+    p.add_argument("--laps", type=int, default=1, help="laps to drive (default 1)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of wall time (default: when the laps are done, at most 15 min)",
+    )
+    p.add_argument("--track", default="builtin", help="track spec for the simulator (default: the built-in circuit)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="model checkpoint (default: the shipped one)")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="the simulator advances only on new commands (deterministic, as fast as the loop allows)",
+    )
+    p.add_argument("--metrics-json", type=Path, default=None, help="write the simulator's closed-loop metrics here")
+    p.add_argument("--car", default="0", help="car id (default 0)")
+    p.add_argument("--accel", default=None, help="server inference path (default: the server's auto choice)")
+    p.add_argument("--server-threads", type=int, default=None, help="server torch threads")
+    p.add_argument("--http-port", type=int, default=0, help="server HTTP port (default: any free port)")
+    p.add_argument("--log-dir", type=Path, default=None, help="keep each role's log here (default: a temp dir)")
+    p.add_argument("--plain", action="store_true", help="plain progress lines instead of a live table")
+    p.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar="ROLE:ARG",
+        help="pass one more argument to a role, e.g. controller:--speed-scale=0.9 (repeatable)",
+    )
+    p.set_defaults(func=run)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:  # runs in the child before exec (Linux): no orphans if the demo is killed
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def percentile(values, q: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(np.asarray(values), q)) if len(values) else float("nan")
+
+
+@dataclass
+class Role:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    log_file: object = None
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log_file = open(self.log_path, "wb")  # noqa: SIM115 - kept open for the child's lifetime
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "launcher.main", *self.argv],
+            stdout=self.log_file,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,  # Ctrl-C reaches the demo only; it stops the roles in order
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+        )
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, sig)
+
+    def tail(self, lines: int = 15) -> str:
+        with contextlib.suppress(OSError):
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        return ""
+
+
+def stop_roles(roles: list[Role], grace_s: float = 8.0) -> None:
+    """SIGINT in order (controller first: the agent's deadman then holds the car safe), SIGKILL stragglers."""
+    for r in roles:
+        r.signal(signal.SIGINT)
+    deadline = time.monotonic() + grace_s
+    for r in roles:
+        if r.proc is None:
+            continue
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            r.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+        if r.alive():
+            r.signal(signal.SIGKILL)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                r.proc.wait(timeout=3)
+        if r.log_file:
+            r.log_file.close()
+
+
+def remove_shm(instance: str) -> list[str]:
+    """Unlink the simulator's blocks if a killed simulator left them behind; returns what was removed."""
+    from protocol.shm import joystick_name, screen_name
+
+    removed = []
+    for name in (screen_name(instance), joystick_name(instance)):
+        p = Path("/dev/shm") / name
+        if p.exists():
+            with contextlib.suppress(OSError):
+                p.unlink()
+                removed.append(name)
+    return removed
+
+
+# ---------------------------------------------------------------------------------------------- live stats
+@dataclass
+class LiveStats:
+    """What the demo hears on the bus (it subscribes like any other tool)."""
+
+    track: object | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    telemetry: object | None = None
+    commands: deque = field(default_factory=lambda: deque(maxlen=20000))  # (t_s, safe)
+    loop_ms: deque = field(default_factory=lambda: deque(maxlen=20000))  # capture → command sent, per frame
+    model_ms: deque = field(default_factory=lambda: deque(maxlen=20000))
+    predictions: deque = field(default_factory=lambda: deque(maxlen=20000))  # t_s
+    seen_frames: set = field(default_factory=set)
+    n_commands: int = 0
+    n_safe: int = 0
+    boundary_failures: int = 0
+    outside: bool = False
+    distance_m: float = 0.0
+    max_speed: float = 0.0
+    _last_pos: tuple | None = None
+    _metrics: object | None = None
+
+    def on_telemetry(self, t) -> None:
+        with self.lock:
+            self.telemetry = t
+            self.max_speed = max(self.max_speed, t.speed)
+            pos = (t.position.x, t.position.z)
+            if self._last_pos is not None:
+                step = ((pos[0] - self._last_pos[0]) ** 2 + (pos[1] - self._last_pos[1]) ** 2) ** 0.5
+                if step < 50:  # a teleport (reset) is not distance driven
+                    self.distance_m += step
+            self._last_pos = pos
+            if self._metrics is not None:
+                import numpy as np
+
+                out = self._metrics.update(t.session_time, np.array(pos), np.array([t.forward.x, t.forward.z]))
+                if out > 0 and not self.outside:
+                    self.boundary_failures += 1
+                self.outside = out > 0
+
+    def on_command(self, c) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self.n_commands += 1
+            self.n_safe += int(c.safe)
+            self.commands.append((now, c.safe))
+            if c.source_frame_id is not None and c.source_frame_id not in self.seen_frames and not c.safe:
+                self.seen_frames.add(c.source_frame_id)
+                if len(self.seen_frames) > 50000:
+                    self.seen_frames.clear()
+                if c.timing.total_ms is not None:
+                    self.loop_ms.append(c.timing.total_ms)
+                if c.timing.model_ms is not None:
+                    self.model_ms.append(c.timing.model_ms)
+
+    def on_prediction(self, _p) -> None:
+        with self.lock:
+            self.predictions.append(time.monotonic())
+
+    def rate(self, q: deque, window_s: float = 2.0, key=lambda x: x) -> float:
+        now = time.monotonic()
+        return sum(1 for x in q if now - key(x) <= window_s) / window_s
+
+
+def _subscribe(session, car: str, stats: LiveStats) -> list:
+    from protocol import keys
+    from protocol.messages import Command, Prediction, Telemetry
+
+    def guarded(cls, fn):
+        def cb(sample):
+            with contextlib.suppress(ValueError):
+                fn(cls.from_bytes(sample.payload.to_bytes()))
+
+        return cb
+
+    return [
+        session.declare_subscriber(keys.telemetry(car), guarded(Telemetry, stats.on_telemetry)),
+        session.declare_subscriber(keys.command(car), guarded(Command, stats.on_command)),
+        session.declare_subscriber(keys.prediction(car), guarded(Prediction, stats.on_prediction)),
+    ]
+
+
+def _alive(session, role: str, name: str) -> bool:
+    from protocol import keys
+
+    return bool(list(session.liveliness().get(keys.alive(role, name), timeout=0.3)))
+
+
+# ---------------------------------------------------------------------------------------------- the demo
+def describe_checkpoint(path: Path) -> str:
+    from inference_server.models.base import read_metadata
+
+    m = read_metadata(path)
+    prov = ", ".join(f"{k}={v}" for k, v in list(m.training.items())[:6]) or "no training record"
+    return (
+        f"{path} — {m.model_id or m.architecture} v{m.version} ({m.architecture}{' + 3D conv' if m.use_3d else ''},"
+        f" output {m.output}, C={m.context_length}); {prov}"
+    )
+
+
+def build_roles(args, endpoint: str, instance: str, udp_port: int, log_dir: Path, metrics_json: Path) -> list[Role]:
+    connect = ["--connect", endpoint]
+    sim = [
+        "sim",
+        "--track",
+        args.track,
+        "--driver",
+        "joystick",
+        "--laps",
+        str(args.laps),
+        "--screen",
+        instance,
+        "--joystick",
+        instance,
+        "--udp",
+        f"127.0.0.1:{udp_port}",
+        "--metrics-json",
+        str(metrics_json),
+    ]
+    sim += ["--lockstep"] if args.lockstep else []
+    server = ["server", "--name", f"demo-{instance[:8]}", "--http-port", str(args.http_port), *connect]
+    server += ["--checkpoint", str(args.checkpoint)] if args.checkpoint else []
+    server += ["--accel", args.accel] if args.accel else []
+    server += ["--threads", str(args.server_threads)] if args.server_threads else []
+    agent = [
+        "agent",
+        "--car",
+        args.car,
+        "--frame-source",
+        f"sim:{instance}",
+        "--udp-port",
+        str(udp_port),
+        "--joystick",
+        f"sim:{instance}",
+        *connect,
+    ]
+    controller = ["controller", "--car", args.car, *connect]
+    argv = {"sim": sim, "server": server, "agent": agent, "controller": controller}
+    for extra in args.extra:
+        role, _, arg = extra.partition(":")
+        if role not in argv or not arg:
+            from protocol.errors import UsageError
+
+            raise UsageError(f"--extra {extra!r}: expected ROLE:ARG with ROLE one of {', '.join(ROLES)}")
+        argv[role].append(arg)
+    return [Role(name, argv[name], log_dir / f"{name}.log") for name in ROLES]
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from protocol.errors import UsageError
+    from protocol.zenoh_config import ZenohSettings
+
+    if args.laps < 1:
+        raise UsageError("--laps must be at least 1")
+    if args.checkpoint is None:
+        from inference_server.config import default_checkpoint
+
+        args.checkpoint = default_checkpoint()
+    if not args.checkpoint.is_file():
+        raise UsageError(f"checkpoint {args.checkpoint} does not exist")
+    max_wall = args.duration if args.duration is not None else 900.0
+    tmp = tempfile.TemporaryDirectory(prefix="deepracing-demo-")
+    log_dir = args.log_dir or Path(tmp.name)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    metrics_json = args.metrics_json or Path(tmp.name) / "metrics.json"
+    instance = uuid.uuid4().hex[:12]
+    port, udp_port = free_tcp_port(), free_udp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+
+    out = _Printer(plain=args.plain)
+    out.line(
+        f"[bold]DeepRacing demo[/bold]: {args.laps} lap(s) of {args.track!r}"
+        f"{' (lockstep)' if args.lockstep else ''}; checkpoint {describe_checkpoint(args.checkpoint)}"
+    )
+    out.line(f"Zenoh router (this process) on {endpoint}; logs in {log_dir}")
+
+    router = zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="router", listen=[endpoint]).to_json5()))
+    stats = LiveStats()
+    with contextlib.suppress(Exception):
+        from simulator.metrics import ClosedLoopMetrics
+        from simulator.track import load_track
+
+        stats.track = load_track(args.track)
+        stats._metrics = ClosedLoopMetrics(stats.track)
+    subs = _subscribe(router, args.car, stats)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    roles = build_roles(args, endpoint, instance, udp_port, log_dir, metrics_json)
+    by_name = {r.name: r for r in roles}
+    interrupted = False
+    outcome = "error"
+    t_start = time.monotonic()
+    try:
+        by_name["sim"].start(env)
+        for name in ("server", "controller", "agent"):
+            by_name[name].start(env)
+        outcome = _wait_ready(router, by_name, args, out, instance)
+        if outcome == "ready":
+            t_drive = time.monotonic()
+            out.line(f"all roles ready after {t_drive - t_start:.1f} s — driving")
+            outcome = _drive(by_name, stats, args, out, max_wall, t_drive)
+    except KeyboardInterrupt:
+        interrupted, outcome = True, "interrupted"
+    finally:
+        out.stop()
+        stop_order = [by_name[n] for n in ("controller", "agent", "server", "sim")]
+        try:
+            stop_roles(stop_order)
+        except KeyboardInterrupt:  # a second Ctrl-C: kill at once
+            for r in stop_order:
+                r.signal(signal.SIGKILL)
+        for s in subs:
+            with contextlib.suppress(Exception):
+                s.undeclare()
+        router.close()
+        leftovers = remove_shm(instance)
+    code = _report(outcome, stats, by_name, metrics_json, args, time.monotonic() - t_start, leftovers, out)
+    if args.log_dir is None and code != 0:
+        kept = Path(tempfile.mkdtemp(prefix="deepracing-demo-logs-"))
+        for r in roles:
+            with contextlib.suppress(OSError):
+                (kept / r.log_path.name).write_bytes(r.log_path.read_bytes())
+        out.line(f"role logs kept in {kept}")
+    tmp.cleanup()
+    return 130 if interrupted else code
+
+
+def _wait_ready(router, by_name: dict[str, Role], args, out, instance: str, timeout_s: float = 240.0) -> str:
+    need = {
+        "server": ("server", f"demo-{instance[:8]}"),
+        "agent": ("agent", args.car),
+        "controller": ("controller", args.car),
+    }
+    ready: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for name, r in by_name.items():
+            if not r.alive():
+                out.line(f"[red]{name} exited during start-up (code {r.proc.returncode}):[/red]\n{r.tail()}")
+                return "error"
+        for name, (role, ident) in need.items():
+            if name not in ready and _alive(router, role, ident):
+                ready.add(name)
+                out.line(f"  {name} ready")
+        if len(ready) == len(need):
+            return "ready"
+        time.sleep(0.2)
+    out.line(f"[red]not ready after {timeout_s:.0f} s: waiting for {sorted(set(need) - ready)}[/red]")
+    return "error"
+
+
+def _drive(by_name: dict[str, Role], stats: LiveStats, args, out, max_wall: float, t0: float) -> str:
+    sim = by_name["sim"]
+    next_line = 0.0
+    while True:
+        now = time.monotonic()
+        if not sim.alive():
+            return "done" if sim.proc.returncode == 0 else "sim_failed"
+        for name in ("server", "agent", "controller"):
+            if not by_name[name].alive():
+                out.line(f"[red]{name} exited (code {by_name[name].proc.returncode}):[/red]\n{by_name[name].tail()}")
+                return "error"
+        if now - t0 >= max_wall:
+            return "duration"
+        out.progress(_progress(stats, args, now - t0))
+        if args.plain and now >= next_line:
+            next_line = now + 5.0
+            out.line(_progress_text(stats, args, now - t0))
+        time.sleep(0.25)
+
+
+def _progress_rows(stats: LiveStats, args, elapsed: float) -> list[tuple[str, str]]:
+    with stats.lock:
+        t = stats.telemetry
+        loop = list(stats.loop_ms)[-600:]
+        cmd_rate = stats.rate(stats.commands, key=lambda x: x[0])
+        pred_rate = stats.rate(stats.predictions)
+        safe_recent = sum(1 for ts, safe in stats.commands if time.monotonic() - ts <= 2.0 and safe)
+        bf, dist = stats.boundary_failures, stats.distance_m
+    lap = f"{(t.lap if t else 0)} / {args.laps}" + (f"  ({t.lap_distance:.0f} m into the lap)" if t else "")
+    return [
+        ("elapsed", f"{elapsed:.1f} s"),
+        ("lap", lap),
+        ("speed", f"{t.speed * 3.6:.0f} km/h" if t else "-"),
+        ("distance driven", f"{dist:.0f} m"),
+        ("boundary failures", str(bf)),
+        ("loop rate", f"{pred_rate:.1f} predictions/s, {cmd_rate:.1f} commands/s ({safe_recent / 2:.1f}/s safe)"),
+        (
+            "capture → command",
+            f"p50 {percentile(loop, 50):.1f} ms, p99 {percentile(loop, 99):.1f} ms "
+            f"(last {len(loop)} frames; paper 61 ms)",
+        ),
+    ]
+
+
+def _progress_text(stats: LiveStats, args, elapsed: float) -> str:
+    return " | ".join(f"{k} {v}" for k, v in _progress_rows(stats, args, elapsed))
+
+
+def _progress(stats: LiveStats, args, elapsed: float):
+    from rich.table import Table
+
+    table = Table(title="DeepRacing demo", show_header=False, min_width=70)
+    for k, v in _progress_rows(stats, args, elapsed):
+        table.add_row(k, v)
+    return table
+
+
+def _report(outcome, stats: LiveStats, by_name, metrics_json: Path, args, wall_s: float, leftovers, out) -> int:
+    metrics = None
+    if metrics_json.is_file():
+        with contextlib.suppress(ValueError, OSError):
+            metrics = json.loads(metrics_json.read_text())
+    loop = list(stats.loop_ms)
+    summary = (metrics or {}).get("summary", metrics or {}) if isinstance(metrics, dict) else {}
+    lines = [
+        f"outcome: {outcome} after {wall_s:.1f} s wall time",
+        f"distance driven {stats.distance_m:.0f} m, top speed {stats.max_speed * 3.6:.0f} km/h, "
+        f"boundary failures (live count) {stats.boundary_failures}",
+        f"commands {stats.n_commands} ({stats.n_safe} safe); capture → command sent p50 {percentile(loop, 50):.1f} ms, "
+        f"p99 {percentile(loop, 99):.1f} ms over {len(loop)} frames (paper: 61 ms; ratio "
+        f"{percentile(loop, 50) / PAPER_LOOP_MS:.2f})",
+    ]
+    if summary:
+        keys_ = (
+            "laps_completed",
+            "boundary_failures",
+            "mean_lap_time_s",
+            "best_lap_time_s",
+            "bfs_m",
+            "mean_raceline_distance_m",
+        )
+        lines.append("simulator metrics: " + ", ".join(f"{k} {_fmt(summary.get(k))}" for k in keys_ if k in summary))
+    if args.metrics_json:
+        lines.append(f"metrics JSON: {args.metrics_json}" + ("" if metrics else " (the simulator wrote none)"))
+    if leftovers:
+        lines.append(f"removed leftover shared memory: {', '.join(leftovers)}")
+    out.line("[bold]report[/bold]\n  " + "\n  ".join(lines))
+    if outcome in ("error", "sim_failed"):
+        for name, r in by_name.items():
+            if r.proc is not None and r.proc.returncode not in (0, None, -2, 130):
+                out.line(f"--- {name} log (exit {r.proc.returncode}) ---\n{r.tail()}")
+        return 1
+    return 0
+
+
+def _fmt(v) -> str:
+    return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+class _Printer:
+    """rich Live table on a terminal, plain lines otherwise (or with --plain)."""
+
+    def __init__(self, plain: bool):
+        from rich.console import Console
+
+        self.console = Console()
+        self.plain = plain or not self.console.is_terminal
+        self.live = None
+
+    def line(self, text: str) -> None:
+        if self.plain:
+            from rich.text import Text
+
+            print(Text.from_markup(text).plain, flush=True)
+        else:
+            self.console.print(text)
+
+    def progress(self, renderable) -> None:
+        if self.plain:
+            return
+        if self.live is None:
+            from rich.live import Live
+
+            self.live = Live(renderable, console=self.console, refresh_per_second=4, transient=False)
+            self.live.start()
+        else:
+            self.live.update(renderable)
+
+    def stop(self) -> None:
+        if self.live is not None:
+            self.live.stop()
+            self.live = None
