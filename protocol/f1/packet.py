@@ -297,7 +297,7 @@ def _decode_checked(datagram: Any) -> Packet | Rejection:
             if datagram is None:
                 return _reject(RejectionKind.NOT_BYTES, "datagram is not a bytes-like object", 0)
         n = len(datagram)
-        if n < 7:
+        if n < 2:
             return _reject(RejectionKind.TOO_SHORT, f"{n} bytes is shorter than any F1 packet header", n)
         fmt = datagram[0] | (datagram[1] << 8)
         table = _TABLES.get(fmt)

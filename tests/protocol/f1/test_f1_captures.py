@@ -1,0 +1,123 @@
+"""Every datagram of every shared capture decodes (except the two bad 2024 events), stream and batch."""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter
+
+import numpy as np
+from conftest import capture_items, capture_path
+
+from protocol import f1
+
+SNAKE = re.compile(r"^[a-z][a-z0-9]*(_[a-z0-9]+)*$")
+
+
+def test_every_datagram_decodes_except_the_two_bad_2024_events(any_capture: str) -> None:
+    rejected = []
+    decoded = Counter()
+    for _, payload in capture_items(any_capture):
+        pkt = f1.decode(payload)
+        if isinstance(pkt, f1.Rejection):
+            rejected.append(pkt)
+            continue
+        assert pkt.packet_format in f1.FORMATS
+        assert len(payload) == pkt.layout.size
+        json.dumps(pkt.to_dict())  # JSON-able, names resolved
+        decoded[pkt.packet_id] += 1
+    if any_capture == "f1-2024-fixtures.pcap":
+        assert sorted(r.size for r in rejected) == [44, 47]
+        for r in rejected:
+            assert r.kind is f1.RejectionKind.WRONG_SIZE
+            assert r.packet_format == 2024 and r.packet_id == f1.PacketId.EVENT
+            assert "event packet (2024) must be 45 bytes" in r.reason
+    else:
+        assert rejected == []
+    assert decoded[f1.PacketId.MOTION] >= 1
+
+
+def test_formats_detected_from_header() -> None:
+    expected = {
+        "f1-2019-catalunya-fixtures.pcap": 2019,
+        "f1-2020-fixtures.pcap": 2020,
+        "f1-2021-fixtures.pcap": 2021,
+        "f1-2022-fixtures.pcap": 2022,
+        "f1-2023-fixtures.pcap": 2023,
+        "f1-2024-fixtures.pcap": 2024,
+        "f1-25-catalunya.pcap": 2025,
+    }
+    for name, fmt in expected.items():
+        formats = {p.packet_format for _, d in capture_items(name) if (p := f1.decode(d)).ok}
+        assert formats == {fmt}, name
+
+
+def test_batch_matches_streaming(any_capture: str) -> None:
+    items = capture_items(any_capture)
+    arrays = f1.decode_capture(capture_path(any_capture))
+    assert arrays.total == len(items)
+    assert arrays.decoded + arrays.rejection_counts.total == len(items)
+    for key, arr in arrays.packets.items():
+        lay = f1.layout(*key)
+        assert arr.dtype == lay.dtype
+        for row, i in zip(arr, arrays.index[key].tolist(), strict=True):
+            assert row.tobytes() == items[i][1]
+        np.testing.assert_array_equal(arrays.times[key], [items[i][0] for i in arrays.index[key].tolist()])
+    reasons = sorted(r.reason for _, r in arrays.rejections)
+    if any_capture == "f1-2024-fixtures.pcap":
+        assert arrays.rejection_counts.as_dict() == {"wrong_size": 2}
+        assert len(reasons) == 2 and all("must be 45 bytes" in r for r in reasons)
+    else:
+        assert reasons == []
+
+
+def test_batch_columns_stack_player_fields() -> None:
+    items = capture_items("f1-25-catalunya.pcap")
+    arrays = f1.decode_capture(items)
+    motion = arrays[(2025, f1.PacketId.MOTION)]
+    assert arrays["motion"] is motion
+    assert motion.shape == (1000,)
+    x = motion["car_motion_data"]["world_position_x"]
+    assert x.shape == (1000, 22)
+    first = f1.decode(items[int(arrays.index[(2025, 0)][0])][1])
+    assert x[0, 5] == first["car_motion_data", 5, "world_position_x"]
+    assert arrays.rejection_counts.total == 0
+
+
+def test_names_are_official_snake_case() -> None:
+    def walk(dt: np.dtype, where: str) -> None:
+        if dt.subdtype is not None:
+            walk(dt.subdtype[0], where)
+            return
+        for name in dt.names or ():
+            assert SNAKE.match(name) and not name.startswith("m_"), f"{where}.{name}"
+            walk(dt.fields[name][0], f"{where}.{name}")
+
+    for lay in f1.layouts():
+        walk(lay.dtype, f"{lay.packet_format}.{lay.name}")
+
+
+def test_layout_sizes_per_format() -> None:
+    sizes = {
+        2019: [1343, 149, 843, 32, 1104, 843, 1347, 1143],
+        2020: [1464, 251, 1190, 35, 1213, 1102, 1307, 1344, 839, 1169],
+        2021: [1464, 625, 970, 36, 1257, 1102, 1347, 1058, 839, 1191, 882, 1155],
+        2022: [1464, 632, 972, 40, 1257, 1102, 1347, 1058, 1015, 1191, 948, 1155],
+        2023: [1349, 644, 1131, 45, 1306, 1107, 1352, 1239, 1020, 1218, 953, 1460, 231, 217],
+        2024: [1349, 753, 1285, 45, 1350, 1133, 1352, 1239, 1020, 1306, 953, 1460, 231, 237, 101],
+        2025: [1349, 753, 1285, 45, 1284, 1133, 1352, 1239, 1042, 954, 1041, 1460, 231, 273, 101, 1131],
+    }
+    sizes[2026] = sizes[2025]
+    for fmt, expected in sizes.items():
+        assert [f1.layout(fmt, pid).size for pid in range(len(expected))] == expected, fmt
+        assert fmt not in (2019,) or 8 not in {lay.packet_id for lay in f1.layouts() if lay.packet_format == fmt}
+
+
+def test_2026_is_the_2025_layout_with_its_own_format() -> None:
+    for pid in range(16):
+        a, b = f1.layout(2025, pid), f1.layout(2026, pid)
+        assert a.dtype == b.dtype
+    rec = f1.new_packet(2026, f1.PacketId.CAR_TELEMETRY)
+    assert rec["header"]["game_year"] == 26
+    pkt = f1.decode(f1.encode(rec))
+    assert pkt.packet_format == 2026 and pkt.name == "car_telemetry"
