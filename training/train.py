@@ -113,6 +113,9 @@ def _metadata(cfg: TrainConfig, ds: LabelledDataset) -> ModelMetadata:
         extra["conv3d_width"] = cfg.conv3d_width
     if cfg.dropout:
         extra["dropout"] = cfg.dropout
+    if base.output in ("waypoints", "bezier"):
+        pos = ds.arrays["positions"]
+        extra["output_scale"] = float(max(1.0, round(float(np.abs(pos).mean()), 1)))
     if "frame_rate_hz" in m:
         extra["frame_rate_hz"] = float(m["frame_rate_hz"])
     overrides["extra"] = extra

@@ -30,6 +30,8 @@ class _AdmiralNet(DrivingModel):
         self.encoder = ImageEncoder(m.image_height, m.image_width, float(m.extra.get("dropout", 0.0)))
         f = self.encoder.features
         self.p = extra_calls(m)
+        # labels are tens of metres; the linear output is scaled so initial outputs are O(label)
+        self.output_scale = float(m.extra.get("output_scale", 1.0))
         self.lstm = nn.LSTM(f, m.hidden_size, batch_first=True)
         if m.use_3d:
             self.video = VideoEncoder(
@@ -65,7 +67,7 @@ class WaypointPredictor(_AdmiralNet):
         self.out = nn.Linear(metadata.hidden_size, 2)
 
     def head(self, features: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
-        return self.out(self.intent(features, frames))
+        return self.out(self.intent(features, frames)) * self.output_scale
 
 
 class BezierPredictor(_AdmiralNet):
@@ -80,4 +82,4 @@ class BezierPredictor(_AdmiralNet):
 
     def head(self, features: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
         grid = self.intent(features, frames)
-        return self.grid(grid).view(-1, self.n + 1, 2)
+        return self.grid(grid).view(-1, self.n + 1, 2) * self.output_scale

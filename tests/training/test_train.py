@@ -1,0 +1,111 @@
+"""Training: every configuration learns on a tiny generated dataset; mirror augmentation; resume; dataset windows."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from inference_server.models.registry import CONFIGURATION_NAMES, load_checkpoint
+from protocol import bezier
+from protocol.errors import UsageError
+from training import augment
+from training.dataset import LabelledDataset, synthetic_dataset
+from training.train import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return synthetic_dataset(tmp_path_factory.mktemp("ds") / "tiny", num_recordings=2, frames_per_recording=24)
+
+
+@pytest.mark.parametrize("name", CONFIGURATION_NAMES)
+def test_each_configuration_loss_decreases(tiny, tmp_path, name):
+    heavy = name in ("waypoint", "bezier")
+    cfg = TrainConfig(
+        model=name, data=tiny, out=tmp_path / name, epochs=100, batch_size=4 if heavy else 8,
+        max_steps=8 if heavy else 12, train_limit=8, lr=2e-3, schedule="constant", mirror=0.0, jitter=0.0,
+        progress=False, val_limit=8, hidden_size=32 if heavy else None, extra_calls=6 if name == "bezier" else None,
+        conv3d_width=0.25 if heavy else None,
+    )  # fmt: skip
+    s = train(cfg)
+    losses = s["step_losses"]
+    assert len(losses) == cfg.max_steps
+    k = 3
+    assert np.mean(losses[-k:]) < 0.8 * np.mean(losses[:k]), losses
+    model = load_checkpoint(s["best"])
+    assert model.metadata.horizon_s == pytest.approx(1.4)
+    rows = list(csv.DictReader((tmp_path / name / "log.csv").open()))
+    assert rows and float(rows[-1]["val_loss"]) > 0
+
+
+def test_resume_continues(tiny, tmp_path):
+    base = dict(model="bezier_no3d", data=tiny, out=tmp_path / "r", batch_size=8, train_limit=8, progress=False,
+                val_limit=8)  # fmt: skip
+    s1 = train(TrainConfig(epochs=1, **base))
+    s2 = train(TrainConfig(epochs=2, resume=True, **base))
+    assert s2["steps"] == 2 * s1["steps"]
+    assert s2["epochs_done"] == 1
+    rows = list(csv.DictReader((tmp_path / "r" / "log.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    with pytest.raises(UsageError, match="resume"):
+        train(TrainConfig(epochs=1, resume=True, **{**base, "out": tmp_path / "none"}))
+
+
+def test_bad_data_path(tmp_path):
+    with pytest.raises(UsageError, match="does not exist"):
+        train(TrainConfig(model="pilotnet", data=tmp_path / "nothing", progress=False))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UsageError, match="no manifest"):
+        train(TrainConfig(model="pilotnet", data=tmp_path / "empty", progress=False))
+
+
+def _arc(kappa: float, v: float = 40.0, n: int = 60, horizon: float = 1.4) -> np.ndarray:
+    t = np.linspace(0, horizon, n)
+    h = kappa * v * t
+    return np.stack([np.sin(h) / kappa, (1 - np.cos(h)) / kappa], -1)
+
+
+def test_mirrored_sample_label_is_mirrored_label(tiny):
+    ds = LabelledDataset.open(tiny)
+    ends = ds.window_ends("train", 5)[:4]
+    b = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in ds.batch(ends, 5).items()}
+    mask = torch.tensor([True, False, True, False])
+    m = augment.mirror(b, mask)
+    assert torch.equal(m["frames"][0], b["frames"][0].flip(2))  # (C, H, W, 3): width flipped
+    assert torch.equal(m["frames"][1], b["frames"][1])
+    torch.testing.assert_close(m["positions"][0, :, 1], -b["positions"][0, :, 1])
+    torch.testing.assert_close(m["positions"][0, :, 0], b["positions"][0, :, 0])
+    torch.testing.assert_close(m["controls"][0, 0], -b["controls"][0, 0])
+    torch.testing.assert_close(m["controls"][0, 1:], b["controls"][0, 1:])
+    torch.testing.assert_close(m["positions"][1], b["positions"][1])
+    # the mirror of a left arc is the right arc of the same curvature, and the Bézier fit follows
+    left, right = _arc(0.02), _arc(-0.02)
+    lab = {
+        "positions": torch.tensor(left[None], dtype=torch.float32),
+        "velocities": torch.zeros(1, 60, 2),
+        "bezier": torch.tensor(bezier.fit(left, 7)[None], dtype=torch.float32),
+        "controls": torch.tensor([[0.3, 0.5, 0.0]]),
+    }
+    mir = augment.mirror_labels(lab, torch.tensor([True]))
+    np.testing.assert_allclose(mir["positions"][0].numpy(), right, atol=1e-4)
+    np.testing.assert_allclose(mir["bezier"][0].numpy(), bezier.fit(right, 7), atol=1e-3)
+
+
+def test_windows_never_straddle_recordings_and_split_by_recording(tiny):
+    ds = LabelledDataset.open(tiny)
+    rec = ds.arrays["recording"]
+    for split in ("train", "val"):
+        ends = ds.window_ends(split, 5)
+        assert len(ends)
+        assert np.all(rec[ends] == rec[ends - 4])
+    tr, va = ds.window_ends("train", 5), ds.window_ends("val", 5)
+    assert not set(rec[tr]) & set(rec[va])
+
+
+def test_colour_jitter_keeps_range():
+    x = torch.rand(3, 5, 3, 66, 200)
+    y = augment.colour_jitter(x, 0.3)
+    assert y.min() >= 0 and y.max() <= 1 and not torch.equal(x, y)
