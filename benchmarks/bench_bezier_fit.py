@@ -1,0 +1,131 @@
+"""Batched least-squares Bézier fit vs per-sample lstsq loops (issue 2, item 5).
+
+The labeller and the losses fit a degree-7 curve to every trajectory of a batch. protocol.bezier
+does the whole batch as ONE matmul against a cached SVD pseudo-inverse; the baselines solve each
+trajectory on its own with numpy.linalg.lstsq and torch.linalg.lstsq (the same Bernstein matrix,
+built once). Target: ≥ 20× faster than the per-sample loop for 1024 trajectories × 60 points.
+
+    .venv/bin/python benchmarks/bench_bezier_fit.py [--batch 1024] [--points 60] [--order 7] [--repeats 7] [--check]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from protocol import bezier
+
+
+def timed(fn, repeats: int, min_time: float = 0.2) -> tuple[float, float]:
+    """(median, best) seconds per call; each repeat loops long enough to be measurable."""
+    fn()
+    t0 = time.perf_counter()
+    fn()
+    once = max(time.perf_counter() - t0, 1e-7)
+    inner = max(1, int(min_time / once))
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        runs.append((time.perf_counter() - t0) / inner)
+    return statistics.median(runs), min(runs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--points", type=int, default=60)
+    ap.add_argument("--order", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--target", type=float, default=20.0)
+    ap.add_argument("--check", action="store_true", help="exit 1 if the ratio to either loop is below --target")
+    a = ap.parse_args(argv)
+    import torch
+
+    rng = np.random.default_rng(0)
+    B, N, n = a.batch, a.points, a.order
+    # realistic trajectories: forward-moving curves plus noise, in metres
+    true_cp = np.cumsum(rng.uniform(0, 10, size=(B, n + 1, 2)), axis=1) * [1.0, 0.2]
+    L = bezier.evaluate(true_cp, N) + rng.normal(scale=0.05, size=(B, N, 2))
+    A = np.array(bezier.bernstein_matrix(N, n))
+    Lt, At = torch.from_numpy(L), torch.from_numpy(A)
+
+    def batched() -> np.ndarray:
+        return bezier.fit(L, n)
+
+    def numpy_loop() -> np.ndarray:
+        return np.stack([np.linalg.lstsq(A, L[b], rcond=None)[0] for b in range(B)])
+
+    def torch_loop() -> torch.Tensor:
+        return torch.stack([torch.linalg.lstsq(At, Lt[b]).solution for b in range(B)])
+
+    from inference_server.models import bezier_torch
+
+    def torch_batched() -> torch.Tensor:
+        return bezier_torch.fit(Lt, n)
+
+    def torch_lstsq_batched() -> torch.Tensor:
+        return torch.linalg.lstsq(At.expand(B, N, n + 1), Lt).solution
+
+    ref = numpy_loop()
+    errs = {
+        "protocol.bezier.fit": np.abs(batched() - ref).max(),
+        "torch loop": np.abs(torch_loop().numpy() - ref).max(),
+        "bezier_torch.fit": np.abs(torch_batched().numpy() - ref).max(),
+    }
+    for name, e in errs.items():
+        if e > 1e-8:
+            print(f"MISMATCH: {name} differs from numpy lstsq by {e:.2e}", file=sys.stderr)
+            return 1
+
+    print(
+        f"Bézier least-squares fit: {B} trajectories × {N} points × 2, degree {n} (float64); "
+        f"numpy {np.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads)"
+    )
+    rows = [
+        ("protocol.bezier.fit (batched, cached SVD pinv, 1 GEMM)", batched),
+        ("per-sample numpy.linalg.lstsq loop [baseline]", numpy_loop),
+        ("per-sample torch.linalg.lstsq loop [baseline]", torch_loop),
+        ("bezier_torch.fit (batched pinv matmul, torch)", torch_batched),
+        ("torch.linalg.lstsq batched (one call)", torch_lstsq_batched),
+    ]
+    res = {}
+    for name, fn in rows:
+        med, best = timed(fn, a.repeats)
+        res[name] = med
+        print(f"  {name:58s} median {med * 1e3:9.3f} ms  best {best * 1e3:9.3f} ms  ({med / B * 1e6:7.3f} µs/traj)")
+    fast = res[rows[0][0]]
+    r_np = res[rows[1][0]] / fast
+    r_torch = res[rows[2][0]] / fast
+    print(f"  ratio vs numpy lstsq loop: {r_np:.1f}×   vs torch lstsq loop: {r_torch:.1f}×   (target ≥ {a.target:g}×)")
+
+    # per-sample t (every trajectory its own times): batched SVD vs the numpy loop with per-sample A
+    t = np.sort(rng.uniform(size=(B, N)), axis=1)
+    t[:, 0], t[:, -1] = 0.0, 1.0
+    Lp = bezier.evaluate(true_cp, t)
+
+    def per_t_batched() -> np.ndarray:
+        return bezier.fit(Lp, n, t=t)
+
+    def per_t_loop() -> np.ndarray:
+        return np.stack([np.linalg.lstsq(bezier.bernstein_matrix(t[b], n), Lp[b], rcond=None)[0] for b in range(B)])
+
+    e = np.abs(per_t_batched() - per_t_loop()).max()
+    m1, _ = timed(per_t_batched, a.repeats)
+    m2, _ = timed(per_t_loop, a.repeats)
+    print(
+        f"  per-sample t: batched SVD {m1 * 1e3:.3f} ms vs per-sample lstsq loop {m2 * 1e3:.3f} ms "
+        f"→ {m2 / m1:.1f}× (max diff {e:.1e})"
+    )
+    ok = r_np >= a.target and r_torch >= a.target
+    print(f"  target {'met' if ok else 'NOT met'}")
+    return 0 if ok or not a.check else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
