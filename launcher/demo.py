@@ -188,6 +188,7 @@ class LiveStats:
     max_speed: float = 0.0
     _last_pos: tuple | None = None
     _metrics: object | None = None
+    probe: object | None = None
 
     def on_telemetry(self, t) -> None:
         with self.lock:
@@ -231,7 +232,82 @@ class LiveStats:
         return sum(1 for x in q if now - key(x) <= window_s) / window_s
 
 
-def _subscribe(session, car: str, stats: LiveStats) -> list:
+class AppliedProbe:
+    """Measures frame capture → command *applied*: the moment the agent wrote the command into the
+    simulator's virtual joystick (``VirtualJoystick.write_time_ns``, same host clock).
+
+    For each command that carries a new frame (non-safe), a worker thread briefly polls the joystick
+    block (read-only seqlock) for the first write at or after the command's publish time whose
+    values match it (the agent's default calibration is the identity), and records
+    ``write_time_ns − capture_time_ns``.
+    """
+
+    def __init__(self, instance: str, max_wait_s: float = 0.05):
+        import queue
+
+        self.instance = instance
+        self.max_wait_ns = int(max_wait_s * 1e9)
+        self.applied_ms: deque = deque(maxlen=100000)
+        self.unmatched = 0
+        self._q: queue.Queue = queue.Queue(maxsize=256)
+        self._stop = threading.Event()
+        self._joy = None
+        self._seen: set = set()
+        self._thread = threading.Thread(target=self._run, name="applied-probe", daemon=True)
+        self._thread.start()
+
+    def on_command(self, c) -> None:
+        if c.safe or c.source_frame_id is None or c.capture_time_ns is None or c.source_frame_id in self._seen:
+            return
+        self._seen.add(c.source_frame_id)
+        if len(self._seen) > 100000:
+            self._seen.clear()
+        with contextlib.suppress(Exception):
+            self._q.put_nowait(c)
+
+    def _attach(self) -> bool:
+        if self._joy is None:
+            from protocol.shm import VirtualJoystick
+
+            try:
+                self._joy = VirtualJoystick(self.instance)
+            except (FileNotFoundError, ValueError):
+                return False
+        return True
+
+    def _run(self) -> None:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                c = self._q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if not self._attach():
+                continue
+            deadline = c.publish_time_ns + self.max_wait_ns
+            found = False
+            while time.monotonic_ns() < deadline and not self._stop.is_set():
+                try:
+                    st = self._joy.read()
+                except (TimeoutError, TypeError):
+                    break
+                if st.write_time_ns >= c.publish_time_ns and abs(st.steer - c.steer) < 1e-6:
+                    self.applied_ms.append((st.write_time_ns - c.capture_time_ns) / 1e6)
+                    found = True
+                    break
+                time.sleep(0.0001)
+            self.unmatched += int(not found)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        if self._joy is not None:
+            with contextlib.suppress(Exception):
+                self._joy.close()
+
+
+def _subscribe(session, car: str, stats: LiveStats, probe: AppliedProbe | None = None) -> list:
     from protocol import keys
     from protocol.messages import Command, Prediction, Telemetry
 
@@ -242,9 +318,14 @@ def _subscribe(session, car: str, stats: LiveStats) -> list:
 
         return cb
 
+    def on_command(c) -> None:
+        stats.on_command(c)
+        if probe is not None:
+            probe.on_command(c)
+
     return [
         session.declare_subscriber(keys.telemetry(car), guarded(Telemetry, stats.on_telemetry)),
-        session.declare_subscriber(keys.command(car), guarded(Command, stats.on_command)),
+        session.declare_subscriber(keys.command(car), guarded(Command, on_command)),
         session.declare_subscriber(keys.prediction(car), guarded(Prediction, stats.on_prediction)),
     ]
 
@@ -353,7 +434,9 @@ def run(args: argparse.Namespace) -> int:
 
         stats.track = load_track(args.track)
         stats._metrics = ClosedLoopMetrics(stats.track)
-    subs = _subscribe(router, args.car, stats)
+    probe = AppliedProbe(instance)
+    stats.probe = probe
+    subs = _subscribe(router, args.car, stats, probe)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     roles = build_roles(args, endpoint, instance, udp_port, log_dir, metrics_json)
     by_name = {r.name: r for r in roles}
@@ -382,6 +465,7 @@ def run(args: argparse.Namespace) -> int:
         for s in subs:
             with contextlib.suppress(Exception):
                 s.undeclare()
+        probe.close()
         router.close()
         leftovers = remove_shm(instance)
     code = _report(outcome, stats, by_name, metrics_json, args, time.monotonic() - t_start, leftovers, out)
@@ -447,6 +531,7 @@ def _progress_rows(stats: LiveStats, args, elapsed: float) -> list[tuple[str, st
         pred_rate = stats.rate(stats.predictions)
         safe_recent = sum(1 for ts, safe in stats.commands if time.monotonic() - ts <= 2.0 and safe)
         bf, dist = stats.boundary_failures, stats.distance_m
+    applied = list(stats.probe.applied_ms)[-600:] if stats.probe is not None else []
     lap = f"{(t.lap if t else 0)} / {args.laps}" + (f"  ({t.lap_distance:.0f} m into the lap)" if t else "")
     return [
         ("elapsed", f"{elapsed:.1f} s"),
@@ -459,6 +544,10 @@ def _progress_rows(stats: LiveStats, args, elapsed: float) -> list[tuple[str, st
             "capture → command",
             f"p50 {percentile(loop, 50):.1f} ms, p99 {percentile(loop, 99):.1f} ms "
             f"(last {len(loop)} frames; paper 61 ms)",
+        ),
+        (
+            "capture → command applied",
+            f"p50 {percentile(applied, 50):.1f} ms, p99 {percentile(applied, 99):.1f} ms (joystick written by the agent)",
         ),
     ]
 
@@ -491,6 +580,12 @@ def _report(outcome, stats: LiveStats, by_name, metrics_json: Path, args, wall_s
         f"p99 {percentile(loop, 99):.1f} ms over {len(loop)} frames (paper: 61 ms; ratio "
         f"{percentile(loop, 50) / PAPER_LOOP_MS:.2f})",
     ]
+    applied = list(stats.probe.applied_ms) if stats.probe is not None else []
+    if applied:
+        lines.append(
+            f"capture → command applied by the agent p50 {percentile(applied, 50):.1f} ms, "
+            f"p99 {percentile(applied, 99):.1f} ms over {len(applied)} frames"
+        )
     if summary:
         keys_ = (
             "laps_completed",

@@ -1,0 +1,249 @@
+"""Closed-loop latency through the real processes: frame capture → command applied by the agent.
+
+For each model configuration it starts, on loopback, the simulator (joystick driver, realtime),
+the capture agent, the inference server and the controller as separate processes joined by a
+Zenoh router in this process, lets the controller drive from the server's predictions and
+measures per frame:
+
+* capture → command applied: the agent's ``VirtualJoystick`` write time (same host clock) minus the
+  frame's capture time stamped by the agent (see ``launcher.demo.AppliedProbe``);
+* capture → command sent (the command's ``timing.total_ms``) and the server's stages;
+* the loop rate (predictions per second).
+
+Then 4 cars on one server: this process publishes 60 Hz frames for 4 cars (4 real simulators and
+agents would not fit beside the server on a 2-core box) and reports each car's prediction rate.
+Baseline: the paper's 61 ms control loop (GTX 1080Ti); ratios are printed beside the figures.
+
+    .venv/bin/python benchmarks/bench_loop.py [--configs bezier bezier_no3d] [--seconds 15]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+PAPER_LOOP_MS = 61.0
+TARGETS = {"bezier": (16.7, 25.0), "bezier_no3d": (8.0, None)}
+
+
+def checkpoint_for(name: str, out: Path) -> tuple[Path, str]:
+    """The shipped checkpoint if it is this configuration, else a random-init one at the paper's size."""
+    from inference_server.config import CHECKPOINT_DIR
+    from inference_server.models.base import read_metadata, save_checkpoint
+    from inference_server.models.registry import build_model, configuration_name, default_metadata
+
+    for p in sorted(CHECKPOINT_DIR.glob("*.pt")):
+        try:
+            if configuration_name(read_metadata(p)) == name:
+                return p, f"shipped {p.name}"
+        except Exception:
+            continue
+    path = out / f"{name}.pt"
+    save_checkpoint(path, build_model(default_metadata(name)).eval())
+    return path, "random init (latency does not depend on the weights)"
+
+
+def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path, accel: str | None) -> dict:
+    import zenoh
+
+    from launcher.demo import (
+        AppliedProbe,
+        LiveStats,
+        Role,
+        _alive,
+        _subscribe,
+        free_tcp_port,
+        free_udp_port,
+        remove_shm,
+        stop_roles,
+    )
+    from protocol.zenoh_config import ZenohSettings
+
+    inst = uuid.uuid4().hex[:12]
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    udp = free_udp_port()
+    router = zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="router", listen=[ep]).to_json5()))
+    car = "bench"
+    server_name = f"bench-{inst[:6]}"
+    argv = {
+        "sim": [
+            "sim",
+            "--track",
+            "builtin",
+            "--driver",
+            "joystick",
+            "--laps",
+            "1000",
+            "--screen",
+            inst,
+            "--joystick",
+            inst,
+            "--udp",
+            f"127.0.0.1:{udp}",
+        ],
+        "server": [
+            "server",
+            "--checkpoint",
+            str(ckpt),
+            "--no-http",
+            "--name",
+            server_name,
+            "--connect",
+            ep,
+            "--status-interval",
+            "0",
+            *(["--accel", accel] if accel else []),
+        ],
+        "agent": [
+            "agent",
+            "--car",
+            car,
+            "--frame-source",
+            f"sim:{inst}",
+            "--udp-port",
+            str(udp),
+            "--joystick",
+            f"sim:{inst}",
+            "--connect",
+            ep,
+        ],
+        "controller": ["controller", "--car", car, "--connect", ep],
+    }
+    roles = {n: Role(n, a, log_dir / f"{name}-{n}.log") for n, a in argv.items()}
+    stats = LiveStats()
+    probe = AppliedProbe(inst)
+    stats.probe = probe
+    subs = _subscribe(router, car, stats, probe)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    try:
+        for n in ("sim", "server", "agent", "controller"):
+            roles[n].start(env)
+        need = {"server": server_name, "agent": car, "controller": car}
+        deadline = time.monotonic() + 240
+        while need and time.monotonic() < deadline:
+            for n, r in roles.items():
+                if not r.alive():
+                    raise RuntimeError(f"{n} exited:\n{r.tail(30)}")
+            for role, ident in list(need.items()):
+                if _alive(router, role, ident):
+                    del need[role]
+            time.sleep(0.2)
+        if need:
+            raise RuntimeError(f"not ready: {sorted(need)}")
+        time.sleep(warm_s)
+        with stats.lock:
+            stats.loop_ms.clear()
+            stats.model_ms.clear()
+        probe.applied_ms.clear()
+        n_pred0 = len(stats.predictions)
+        t0 = time.monotonic()
+        time.sleep(seconds)
+        elapsed = time.monotonic() - t0
+        with stats.lock:
+            sent = np.array(stats.loop_ms)
+            model = np.array(stats.model_ms)
+            n_pred = len(stats.predictions) - n_pred0
+        applied = np.array(probe.applied_ms)
+        server_line = next((ln for ln in roles["server"].tail(40).splitlines() if "paths tried" in ln), "")
+        return {
+            "applied": applied,
+            "sent": sent,
+            "model": model,
+            "rate": n_pred / elapsed,
+            "unmatched": probe.unmatched,
+            "server": server_line.split(": ", 1)[-1],
+        }
+    finally:
+        stop_roles([roles[n] for n in ("controller", "agent", "server", "sim")])
+        for s in subs:
+            s.undeclare()
+        probe.close()
+        router.close()
+        remove_shm(inst)
+
+
+def pct(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--configs", nargs="+", default=["bezier", "bezier_no3d"])
+    ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--warm", type=float, default=3.0)
+    ap.add_argument("--cars", type=int, default=4)
+    ap.add_argument("--accel", default=None)
+    ap.add_argument("--skip-cars", action="store_true")
+    args = ap.parse_args()
+    print(
+        f"bench_loop: {os.cpu_count()} CPU core(s), load average {os.getloadavg()[0]:.1f}; "
+        f"baseline: the paper's control loop {PAPER_LOOP_MS} ms (GTX 1080Ti)"
+    )
+    ok = True
+    with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
+        for name in args.configs:
+            ckpt, origin = checkpoint_for(name, Path(tmp))
+            r = run_loop(name, ckpt, args.seconds, args.warm, Path(tmp), args.accel)
+            a, s = r["applied"], r["sent"]
+            p50, p99 = pct(a, 50), pct(a, 99)
+            target = TARGETS.get(name, (None, None))
+            verdict = []
+            if target[0] is not None:
+                verdict.append(f"p50 target ≤ {target[0]} ms: {'met' if p50 <= target[0] else 'MISSED'}")
+                ok &= p50 <= target[0]
+            if target[1] is not None:
+                verdict.append(f"p99 target ≤ {target[1]} ms: {'met' if p99 <= target[1] else 'MISSED'}")
+                ok &= p99 <= target[1]
+            print(f"{name:12s} ({origin}); server {r['server']}")
+            print(
+                f"  capture → command applied  p50 {p50:6.2f} ms  p99 {p99:6.2f} ms  (n={a.size}, "
+                f"unmatched {r['unmatched']}); ratio to paper 61 ms: p50 {p50 / PAPER_LOOP_MS:.3f}, "
+                f"p99 {p99 / PAPER_LOOP_MS:.3f}; speed-up ×{PAPER_LOOP_MS / p50:.1f}"
+            )
+            print(
+                f"  capture → command sent     p50 {pct(s, 50):6.2f} ms  p99 {pct(s, 99):6.2f} ms; server model "
+                f"p50 {pct(r['model'], 50):.2f} ms; loop rate {r['rate']:.1f} Hz; " + "; ".join(verdict)
+            )
+        if not args.skip_cars:
+            import zenoh
+            from bench_server import free_port, run_cars, start_server, wait_ready
+
+            from protocol.zenoh_config import ZenohSettings
+
+            for name in args.configs:
+                ckpt, origin = checkpoint_for(name, Path(tmp))
+                port = free_port()
+                proc = start_server(ckpt, port, args.accel or "auto", 0)
+                sess = zenoh.open(zenoh.Config.from_json5(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"]).to_json5()))
+                try:
+                    wait_ready(sess, f"bench{port}", proc)
+                    res = run_cars(sess, args.cars, 60.0, min(args.seconds, 10.0))
+                    rates = [v["rate_hz"] for v in res.values()]
+                    lat = np.concatenate([v["lat"] for v in res.values()])
+                    print(
+                        f"{name:12s} {args.cars} cars on one server: per-car prediction rate min {min(rates):.1f} Hz,"
+                        f" mean {np.mean(rates):.1f} Hz (target ≥ 30: {'met' if min(rates) >= 30 else 'MISSED'}); "
+                        f"capture → prediction p50 {pct(lat, 50):.2f} ms p99 {pct(lat, 99):.2f} ms"
+                    )
+                    ok &= min(rates) >= 30
+                finally:
+                    sess.close()
+                    proc.terminate()
+                    proc.wait(timeout=15)
+    print("all targets met" if ok else "some targets missed (see above)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
