@@ -10,6 +10,7 @@ A dataset is a directory::
     controls.npy         (N, 3) float32 steer (+ left), throttle, brake at the frame's time
     speed.npy            (N,) float32 m/s
     session_time.npy     (N,) float64 s
+    capture_ns.npy       (N,) int64 agent clock of the frame (optional)
     recording.npy        (N,) int32 index into manifest["recordings"]
     segment.npy          (N,) int32 contiguous-run id: a window never straddles two segments
 
@@ -30,6 +31,7 @@ from protocol.errors import UsageError
 
 FORMAT_VERSION = 1
 ARRAYS = ("positions", "velocities", "bezier", "controls", "speed", "session_time", "recording", "segment")
+OPTIONAL = ("capture_ns",)  # the agent clock of each frame (recordings only)
 
 
 def write_dataset(
@@ -48,8 +50,9 @@ def write_dataset(
         if len(arrays[name]) != n:
             raise ValueError(f"{name} has {len(arrays[name])} rows for {n} frames")
     np.save(out / "frames.npy", np.ascontiguousarray(frames, dtype=np.uint8))
-    for name in ARRAYS:
-        np.save(out / f"{name}.npy", arrays[name])
+    for name in ARRAYS + OPTIONAL:
+        if name in arrays:
+            np.save(out / f"{name}.npy", arrays[name])
     manifest = dict(manifest)
     manifest.update(
         format_version=FORMAT_VERSION,
@@ -91,6 +94,7 @@ class LabelledDataset:
             raise UsageError(f"{root}: dataset incomplete, missing {', '.join(m + '.npy' for m in missing)}")
         frames = np.load(root / "frames.npy", mmap_mode="r")
         arrays = {n: np.load(root / f"{n}.npy") for n in ARRAYS}
+        arrays.update({n: np.load(root / f"{n}.npy") for n in OPTIONAL if (root / f"{n}.npy").is_file()})
         return cls(root, manifest, frames, arrays)
 
     def __len__(self) -> int:

@@ -221,7 +221,7 @@ def label_recording(path: Path, horizon_s: float, num_points: int, image_size: t
     fid = fids[idx]
     seg = np.concatenate(seg_ids)
     brk = np.concatenate([[0], np.cumsum((np.diff(fid) != 1) | (np.diff(seg) != 0))]).astype(np.int32)
-    out.update(frames=frames, session_time=ft_all[idx], segment_local=brk, metadata=dict(rec.metadata))
+    out.update(frames=frames, session_time=ft_all[idx], capture_ns=capture_ns[idx], segment_local=brk, metadata=dict(rec.metadata))
     return out
 
 
@@ -267,6 +267,7 @@ def label(
         k: np.concatenate([r[k] for r in per]) for k in ("positions", "velocities", "controls", "speed")
     }
     arrays["session_time"] = np.concatenate([r["session_time"] for r in per])
+    arrays["capture_ns"] = np.concatenate([r["capture_ns"] for r in per]).astype(np.int64)
     arrays["recording"] = np.concatenate([np.full(len(r["frames"]), i, np.int32) for i, r in enumerate(per)])
     offs = np.cumsum([0] + [int(r["segment_local"].max()) + 1 for r in per])
     arrays["segment"] = np.concatenate([r["segment_local"] + offs[i] for i, r in enumerate(per)]).astype(np.int32)
