@@ -19,8 +19,9 @@ In-process API (what training and evaluation use)::
     state.position, state.velocity, state.forward, state.yaw # game world frame: x, z ground, y up
     state.lap, state.lap_distance, state.lap_time, sim.lap_times, sim.time
 
-Frames: the game's world frame (x, z on the ground, y up). Our 2D ground-plane maths uses
-(x, z) as a right-handed plane seen from above: ``yaw`` is the heading counter-clockwise from +x
-towards +z, "left" is the heading turned counter-clockwise, forward = (cos yaw, 0, sin yaw),
-right = (sin yaw, 0, −cos yaw). The CLI (``deepracing sim``) lives in ``simulator.cli``.
+Frames: the game's world frame (x, z on the ground, y up), right-handed: seen from above with x
+to the right, z points down the page (checked against the F1 25 capture: the game's right
+vector is forward turned +90° in (x, z)). ``yaw`` = atan2(forward_z, forward_x); forward =
+(cos yaw, 0, sin yaw), right = (−sin yaw, 0, cos yaw), left turns decrease yaw. The game's own
+yaw field is atan2(forward_x, forward_z) (what the UDP motion packet carries). The CLI (``deepracing sim``) lives in ``simulator.cli``.
 """

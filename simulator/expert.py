@@ -119,7 +119,7 @@ class ExpertDriver:
         lookahead = max(c.min_lookahead_m, c.gamma_s * v)
         # Ego frame at the rear axle: x forward, y left.
         f = np.array([math.cos(state.yaw), math.sin(state.yaw)])
-        left = np.array([-f[1], f[0]])
+        left = np.array([f[1], -f[0]])
         rear = xz - f * veh.cg_to_rear_m
         span = int((lookahead + veh.wheelbase_m) * 2 / self.ds) + 5
         pts = self.line_xy[(i + np.arange(span)) % len(self.line_xy)] - rear

@@ -1,8 +1,11 @@
 """Closed smooth plane curves: periodic splines resampled by arc length, with fast projection.
 
-Points are 2D ``(x, z)`` in the game's ground plane (see ``simulator.track``). Seen from above
-with ``x`` to the right and ``z`` up the page, "left" of a heading ``t`` is ``t`` turned
-counter-clockwise, ``(-t_z, t_x)``; a positive curvature turns left.
+Points are 2D ``(x, z)`` in the game's ground plane (see ``simulator.track``). The game's world
+frame is right-handed with y up, so seen from above with ``x`` to the right, ``z`` points DOWN
+the page (checked against a real capture: the game's right vector is the forward vector turned
+by +90° in (x, z) coordinates). Hence the car's left of a heading ``t = (t_x, t_z)`` is
+``(t_z, -t_x)``, and a positive curvature (a left turn) turns the heading angle ``atan2(t_z, t_x)``
+negatively.
 """
 
 from __future__ import annotations
@@ -53,8 +56,8 @@ class ClosedCurve:
         self.xy = np.column_stack([x, z])
         speed = np.hypot(dx, dz)
         self.tangent = np.column_stack([dx, dz]) / speed[:, None]
-        self.normal = np.column_stack([-self.tangent[:, 1], self.tangent[:, 0]])  # left
-        self.curvature = (dx * ddz - dz * ddx) / speed**3
+        self.normal = np.column_stack([self.tangent[:, 1], -self.tangent[:, 0]])  # the driver's left
+        self.curvature = -(dx * ddz - dz * ddx) / speed**3  # > 0 turning left
         self.heading = np.arctan2(self.tangent[:, 1], self.tangent[:, 0])
         self._tree = cKDTree(self.xy)
 

@@ -58,7 +58,7 @@ class ClosedLoopMetrics:
     def footprint(self, xz: np.ndarray, forward_xz: np.ndarray) -> np.ndarray:
         f = np.asarray(forward_xz, dtype=float)
         f = f / max(1e-9, float(np.hypot(*f)))
-        left = np.array([-f[1], f[0]])
+        left = np.array([f[1], -f[0]])
         c = np.asarray(xz, dtype=float)
         hl, hw = self.half_length, self.half_width
         return np.array(
@@ -68,7 +68,7 @@ class ClosedLoopMetrics:
     def update(
         self, time_s: float, xz: np.ndarray, forward_xz: np.ndarray | None = None, yaw: float | None = None
     ) -> float:
-        """Add one pose (ground-plane position and heading as a forward vector or yaw CCW from +x);
+        """Add one pose (ground-plane (x, z) and heading as a forward vector or the angle atan2(f_z, f_x));
         returns how far the footprint is outside the limits now (0 inside)."""
         if forward_xz is None:
             if yaw is None:

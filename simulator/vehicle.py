@@ -1,7 +1,9 @@
 """A single-track (bicycle) model that behaves like an F1 car at racing speed.
 
-Body frame: x forward, y left, yaw counter-clockwise seen from above (our 2D ground plane is the
-game's ``(x, z)``; see ``simulator.geometry``). Tyres: a Pacejka-like saturating lateral force
+Body frame: x forward, y left, yaw rate positive turning left. The pose lives in the game's
+ground plane ``(x, z)`` with ``yaw`` the heading angle ``atan2(forward_z, forward_x)``; because
+the game's frame is right-handed with y up, a left turn DEcreases that angle (see
+``simulator.geometry``). Tyres: a Pacejka-like saturating lateral force
 ``μ F_z sin(C atan(B α))`` per axle inside a friction circle shared with the longitudinal force.
 Normal loads grow with aero downforce (grip rises with speed); drag and engine power set the top
 speed (≈ 88 m/s); brakes give ≈ 4.5 g at speed. The steering actuator has a lock and a rate
@@ -69,7 +71,7 @@ class VehicleConfig(BaseModel):
 
 @dataclass(slots=True)
 class VehicleState:
-    """Pose and motion in the ground plane: (x, z) position of the centre of gravity, yaw CCW."""
+    """Pose and motion in the ground plane: (x, z) of the centre of gravity, heading angle yaw."""
 
     x: float = 0.0
     z: float = 0.0
@@ -179,10 +181,11 @@ class Vehicle:
             s.r += r_dot * dt
             s.ax, s.ay = ax, ay
         # Pose (semi-implicit: the updated velocities move the car).
-        s.yaw += s.r * dt
+        s.yaw -= s.r * dt  # a left turn decreases the (x, z) heading angle
         cy, sy = math.cos(s.yaw), math.sin(s.yaw)
-        s.x += (s.vx * cy - s.vy * sy) * dt
-        s.z += (s.vx * sy + s.vy * cy) * dt
+        # forward = (cos, sin), left = (sin, −cos) in (x, z)
+        s.x += (s.vx * cy + s.vy * sy) * dt
+        s.z += (s.vx * sy - s.vy * cy) * dt
         if s.yaw > math.pi:
             s.yaw -= 2 * math.pi
         elif s.yaw < -math.pi:

@@ -66,8 +66,8 @@ class SimState:
     velocity: np.ndarray  # (3,)
     forward: np.ndarray  # (3,) unit
     right: np.ndarray  # (3,) unit
-    yaw: float  # ground-plane heading, rad, CCW from +x towards +z
-    yaw_rate: float
+    yaw: float  # heading angle atan2(forward_z, forward_x), rad (a left turn decreases it)
+    yaw_rate: float  # rad/s, + turning left
     speed: float
     vx: float
     vy: float
@@ -116,7 +116,7 @@ class Simulator:
         speed: float | None = None,
     ) -> SimState:
         """Put the car on the racing line at lap distance ``progress`` (default: the start line),
-        ``lateral`` m to the left of it, ``heading`` rad off its direction, at ``speed`` m/s
+        ``lateral`` m to the left of it, ``heading`` rad off its direction (+ = pointing left), at ``speed`` m/s
         (default 0 at the start line, 40 m/s elsewhere); restarts time, laps and the frame count."""
         tr = self.track
         if progress is None:
@@ -128,7 +128,7 @@ class Simulator:
         xz = xz + tr.raceline.normal[i] * lateral
         if speed is None:
             speed = 0.0 if progress is None else 40.0
-        self.vehicle.state = VehicleState(x=float(xz[0]), z=float(xz[1]), yaw=float(yaw + heading), vx=float(speed))
+        self.vehicle.state = VehicleState(x=float(xz[0]), z=float(xz[1]), yaw=float(yaw - heading), vx=float(speed))
         self.time = 0.0
         self.frame = 0
         s0 = float(tr.progress(xz[None])[0])
@@ -186,7 +186,7 @@ class Simulator:
         st = state or self._state
         c = self.config.vehicle
         f = st.forward[[0, 2]]
-        left = np.array([-f[1], f[0]])
+        left = np.array([f[1], -f[0]])
         hl, hw = c.length_m / 2, c.width_m / 2
         centre = st.xz
         return np.array(
@@ -204,8 +204,8 @@ class Simulator:
         cy, sy = math.cos(st.yaw), math.sin(st.yaw)
         s = self._last_s
         y = float(tr.height_at(s))
-        vxw = st.vx * cy - st.vy * sy
-        vzw = st.vx * sy + st.vy * cy
+        vxw = st.vx * cy + st.vy * sy
+        vzw = st.vx * sy - st.vy * cy
         gear, rpm = self.vehicle.gear_and_rpm(st.speed)
         lap = len(self._lap_times) + 1
         return SimState(
@@ -214,7 +214,7 @@ class Simulator:
             position=np.array([st.x, y, st.z]),
             velocity=np.array([vxw, 0.0, vzw]),
             forward=np.array([cy, 0.0, sy]),
-            right=np.array([sy, 0.0, -cy]),
+            right=np.array([-sy, 0.0, cy]),  # the game's right: forward turned +90° in (x, z)
             yaw=st.yaw,
             yaw_rate=st.r,
             speed=st.speed,

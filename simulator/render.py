@@ -1,0 +1,320 @@
+"""The driver's view: a pinhole camera at the driver's eye over a flat ground plane, drawn with OpenCV.
+
+Everything is polygons projected from the ground plane: sky (gradient) and a treeline silhouette
+that turns with the car's yaw, grass, run-off (gravel or tarmac by section), asphalt, white limit
+lines, red/white kerbs at corners, a start line; then vertical things drawn far to near (painter's
+order): barriers with alternating advertising panels, marker posts and grandstands, so motion
+shows between frames. On a flat plane the image row of a ground point depends only on its forward
+distance, so nearer ground never covers a farther object and ground layers need no sorting.
+Strips are clipped against the near plane per polyline (the vertex behind it slides along the
+track to the plane). Coordinates go to OpenCV with 4 fractional bits so motion is sub-pixel smooth
+even at the model's 200×66.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from simulator.track import Track
+from simulator.world import CameraConfig, LookConfig, SimState
+
+_SHIFT = 4
+_SCALE = 1 << _SHIFT
+_NEAR = 0.3
+
+_PALETTE = {
+    "grass": (62, 128, 52),
+    "gravel": (196, 178, 140),
+    "runoff": (92, 92, 96),
+    "asphalt": (70, 70, 74),
+    "line": (235, 235, 235),
+    "kerb_red": (200, 30, 30),
+    "kerb_white": (240, 240, 240),
+    "barrier": (170, 170, 175),
+    "ad_a": (20, 70, 170),
+    "ad_b": (230, 230, 230),
+    "ad_c": (210, 40, 40),
+    "post": (245, 245, 245),
+    "post_top": (230, 120, 20),
+    "stand": (120, 122, 135),
+    "stand_roof": (60, 60, 70),
+    "trees": (38, 84, 40),
+    "cockpit": (22, 22, 26),
+    "start": (250, 250, 250),
+}
+
+
+class Renderer:
+    """Renders ``SimState`` snapshots of one track at one resolution (reuse it: it caches geometry)."""
+
+    def __init__(self, track: Track, camera: CameraConfig | None = None, look: LookConfig | None = None, seed: int = 0):
+        self.track = track
+        self.cam = camera or CameraConfig()
+        self.look = look or LookConfig()
+        rng = np.random.default_rng([seed, 7])
+        self.colours: dict[str, tuple[int, int, int]] = {}
+        for name, rgb in _PALETTE.items():
+            jitter = 1.0 + rng.uniform(-1, 1, 3) * self.look.colour_jitter
+            c = np.clip(np.asarray(rgb) * jitter * self.look.brightness, 0, 255)
+            self.colours[name] = tuple(int(v) for v in c)
+        sky = np.clip(np.asarray(self.look.sky_rgb) * self.look.brightness, 0, 255)
+        self.sky = sky
+        self.w, self.h = self.cam.width, self.cam.height
+        self.fx = (self.w / 2) / math.tan(math.radians(self.cam.fov_deg) / 2)
+        self.cx, self.cy = self.w / 2, self.h / 2
+        self._build_geometry()
+        self._sky_img = self._sky_gradient()
+        self._tree_phase = rng.uniform(0, 2 * np.pi, 6)
+
+    # ------------------------------------------------------------------ geometry
+
+    def _build_geometry(self) -> None:
+        tr = self.track
+        c = tr.centre
+        n = len(c)
+        s = c.s
+        wl, wr, nrm = tr.w_left, tr.w_right, c.normal
+        k = np.abs(c.curvature)
+        win = max(1, round(20.0 / c.ds))
+        kmax = np.max([np.roll(k, j) for j in range(-win, win + 1, max(1, win // 4))], axis=0)
+        self.kerb = kmax > 1.0 / 260.0
+        kerb_w = np.where(self.kerb, 1.3, 0.0)
+
+        def off(lat: np.ndarray) -> np.ndarray:
+            return c.xy + nrm * lat[:, None]
+
+        self.lines = {
+            "edge_l": off(wl),
+            "line_l": off(wl - 0.3),
+            "edge_r": off(-wr),
+            "line_r": off(-wr + 0.3),
+            "kerb_l": off(wl + kerb_w),
+            "kerb_r": off(-wr - kerb_w),
+            "run_l": off(wl + 9.0),
+            "run_r": off(-wr - 9.0),
+            "barrier_l": off(wl + 11.0),
+            "barrier_r": off(-wr - 11.0),
+            "post_l": off(wl + 4.0),
+            "post_r": off(-wr - 4.0),
+            "stand_l": off(wl + 16.0),
+            "stand_r": off(-wr - 16.0),
+            "start_a": off(wl),
+            "start_b": off(-wr),
+        }
+        self.gravel = (np.floor(s / 250.0) % 2 == 0) & self.kerb
+        self.kerb_red = np.floor(s / 4.0) % 2 == 0
+        self.ad_kind = (np.floor(s / 12.0) % 3).astype(int)
+        self.post_at = np.zeros(n, dtype=bool)
+        self.post_at[(np.arange(0, tr.length, 30.0) / c.ds).astype(int) % n] = True
+        length = tr.length
+        ds_from_start = np.minimum(s, length - s)
+        self.stand_l = ds_from_start < 220.0
+        self._k = {name: i for i, name in enumerate(self.lines)}
+        self._stack = np.stack(list(self.lines.values()))
+        cdist = self.cam.view_distance_m
+        self._offs = np.concatenate(
+            [np.arange(-8.0, 40.0, 1.0), np.arange(40.0, 120.0, 3.0), np.arange(120.0, cdist, 8.0)]
+        )
+        self._offs_idx = np.round(self._offs / c.ds).astype(int)
+        self._palette_list = list(self.colours.values())
+        self._cidx = {name: i for i, name in enumerate(self.colours)}
+        self._ad_colour_idx = np.array([self._cidx["ad_a"], self._cidx["ad_b"], self._cidx["ad_c"]])
+        self.stand_r = ((s > 0.30 * length) & (s < 0.30 * length + 160)) | (
+            (s > 0.62 * length) & (s < 0.62 * length + 120)
+        )
+
+    def _sky_gradient(self) -> np.ndarray:
+        t = np.linspace(0.0, 1.0, self.h)[:, None]
+        top = self.sky * 0.8
+        bottom = np.minimum(255, self.sky * 1.1 + 30)
+        col = top[None, :] * (1 - t) + bottom[None, :] * t
+        img = np.repeat(col[:, None, :], self.w, axis=1)
+        return img.astype(np.uint8)
+
+    # ------------------------------------------------------------------ projection
+
+    def _camera(self, state: SimState) -> None:
+        yaw = state.yaw
+        self.f = np.array([math.cos(yaw), math.sin(yaw)])
+        self.r = np.array([-math.sin(yaw), math.cos(yaw)])  # the driver's right
+        self.eye = state.xz + self.f * self.cam.forward_m
+        th = math.radians(self.cam.pitch_deg)
+        self.cos_t, self.sin_t = math.cos(th), math.sin(th)
+
+    def _uv(self, fw: np.ndarray, rt: np.ndarray, y: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame ground coordinates (forward, right) at height ``y`` → (pixels × 2^shift, depth)."""
+        up = np.asarray(y, dtype=float) - self.cam.height_m
+        depth = fw * self.cos_t + up * self.sin_t
+        vert = -fw * self.sin_t + up * self.cos_t
+        dd = np.maximum(depth, 1e-3)
+        uv = np.stack([self.cx + self.fx * rt / dd, self.cy - self.fx * vert / dd], axis=-1)
+        return np.clip(uv * _SCALE, -4e6, 4e6), depth
+
+    @staticmethod
+    def _clip(fw: np.ndarray, rt: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Slide vertices behind the near plane along the polyline to the plane; mask the rest."""
+        valid = fw > near
+        fw, rt = fw.copy(), rt.copy()
+        bad = ~valid
+        nxt = np.zeros_like(valid)
+        nxt[:-1] = bad[:-1] & valid[1:]
+        prv = np.zeros_like(valid)
+        prv[1:] = bad[1:] & valid[:-1]
+        for mask, step in ((nxt, 1), (prv, -1)):
+            i = np.nonzero(mask)[0]
+            if len(i):
+                j = i + step
+                w = (near - fw[i]) / (fw[j] - fw[i])
+                rt[i] = rt[i] + (rt[j] - rt[i]) * w
+                fw[i] = near
+        return fw, rt, valid | nxt | prv
+
+    # ------------------------------------------------------------------ drawing
+
+    def _strip(self, img: np.ndarray, a: str, b: str, colour, mask: np.ndarray | None = None) -> None:
+        """Fill the ground strip between the window's polylines ``a`` and ``b`` (rows where ``mask``)."""
+        fa, ra, va = self._clip(self._fw[self._k[a]], self._rt[self._k[a]], _NEAR)
+        fb, rb, vb = self._clip(self._fw[self._k[b]], self._rt[self._k[b]], _NEAR)
+        ok = va & vb
+        if mask is not None:
+            ok &= mask
+        if not ok.any():
+            return
+        ua, _ = self._uv(fa, ra, 0.0)
+        ub, _ = self._uv(fb, rb, 0.0)
+        ua, ub = ua.astype(np.int32), ub.astype(np.int32)
+        # Runs of consecutive valid rows, cut in chunks so a strip that curls back can't self-overlap
+        # (OpenCV fills with the even-odd rule).
+        edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+        starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+        polys = []
+        for s0, e0 in zip(starts, ends, strict=True):
+            for c0 in range(s0, e0 - 1, 16):
+                c1 = min(e0, c0 + 17)
+                if c1 - c0 >= 2:
+                    polys.append(np.concatenate([ua[c0:c1], ub[c0:c1][::-1]]))
+        for poly in polys:
+            cv2.fillPoly(img, [poly], colour, lineType=cv2.LINE_8, shift=_SHIFT)
+
+    def _walls(self, line: str, mask: np.ndarray, y0: float, y1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vertical quads standing on polyline segments (i, i+1) where both ends are in front."""
+        fw, rt = self._fw[self._k[line]], self._rt[self._k[line]]
+        ok = fw > _NEAR
+        qi = np.nonzero(ok[:-1] & ok[1:] & mask[:-1])[0]
+        if not len(qi):
+            return np.zeros((0, 4, 2)), np.zeros(0), qi
+        g0, d0 = self._uv(fw[qi], rt[qi], y0)
+        g1, d1 = self._uv(fw[qi + 1], rt[qi + 1], y0)
+        t0, _ = self._uv(fw[qi], rt[qi], y1)
+        t1, _ = self._uv(fw[qi + 1], rt[qi + 1], y1)
+        return np.stack([g0, g1, t1, t0], axis=1), 0.5 * (d0 + d1), qi
+
+    def render(self, state: SimState, out: np.ndarray | None = None) -> np.ndarray:
+        """The RGB uint8 image (height, width, 3) seen from the car in ``state``."""
+        col = self.colours
+        self._camera(state)
+        img = out if out is not None else np.empty((self.h, self.w, 3), np.uint8)
+        np.copyto(img, self._sky_img)
+        horizon = self.cy + self.fx * math.tan(math.radians(self.cam.pitch_deg))
+        self._treeline(img, state.yaw, horizon)
+        hz = int(max(0, min(self.h, math.floor(horizon))))
+        img[hz:] = col["grass"]
+
+        tr = self.track
+        n = len(tr.centre)
+        i0 = int(tr.centre.index(state.lap_distance))
+        idx = (i0 + self._offs_idx) % n
+        d = self._stack[:, idx] - self.eye  # (K, M, 2)
+        self._fw = d @ self.f
+        self._rt = d @ self.r
+
+        # Ground layers (bottom to top).
+        grav = self.gravel[idx]
+        for side in ("l", "r"):
+            self._strip(img, "kerb_" + side, "run_" + side, col["gravel"], grav)
+            self._strip(img, "kerb_" + side, "run_" + side, col["runoff"], ~grav)
+        self._strip(img, "edge_l", "edge_r", col["asphalt"])
+        self._strip(img, "edge_l", "line_l", col["line"])
+        self._strip(img, "edge_r", "line_r", col["line"])
+        kerb = self.kerb[idx]
+        red = kerb & self.kerb_red[idx]
+        for side in ("l", "r"):
+            self._strip(img, "edge_" + side, "kerb_" + side, col["kerb_white"], kerb)
+            self._strip(img, "edge_" + side, "kerb_" + side, col["kerb_red"], red)
+        start = np.abs(((self._offs + state.lap_distance) + tr.length / 2) % tr.length - tr.length / 2) < 1.5
+        if start.any():
+            self._strip(img, "edge_l", "edge_r", col["start"], start)
+
+        # Vertical things, far to near.
+        quads, depths, colours = [], [], []
+        everywhere = np.ones(len(idx), dtype=bool)
+        for side in ("l", "r"):
+            q, dq, qi = self._walls("barrier_" + side, everywhere, 0.0, 1.1)
+            quads.append(q)
+            depths.append(dq)
+            colours.append(self._ad_colour_idx[self.ad_kind[idx[qi]]])
+            stand = (self.stand_l if side == "l" else self.stand_r)[idx]
+            q, dq, _ = self._walls("stand_" + side, stand, 0.0, 9.0)
+            quads.append(q)
+            depths.append(dq + 0.01)
+            colours.append(np.full(len(dq), self._cidx["stand"]))
+            q, dq, _ = self._walls("stand_" + side, stand, 9.0, 10.5)
+            quads.append(q)
+            depths.append(dq)
+            colours.append(np.full(len(dq), self._cidx["stand_roof"]))
+            k = self._k["post_" + side]
+            pi = np.nonzero(self.post_at[idx] & (self._fw[k] > 1.0))[0]
+            if len(pi):
+                fw, rt = self._fw[k][pi], self._rt[k][pi]
+                g, dg = self._uv(fw, rt, 0.0)
+                m, _ = self._uv(fw, rt, 2.0)
+                t, _ = self._uv(fw, rt, 2.6)
+                hw = np.zeros((len(pi), 2))
+                hw[:, 0] = 0.15 * self.fx * _SCALE / np.maximum(dg, 1e-3)
+                quads.append(np.stack([g - hw, g + hw, m + hw, m - hw], axis=1))
+                quads.append(np.stack([m - hw, m + hw, t + hw, t - hw], axis=1))
+                depths += [dg, dg - 0.001]
+                colours += [np.full(len(pi), self._cidx["post"]), np.full(len(pi), self._cidx["post_top"])]
+        q_all = np.concatenate(quads).astype(np.int32)
+        d_all = np.concatenate(depths)
+        c_all = np.concatenate(colours).astype(int)
+        palette = self._palette_list
+        for j in np.argsort(-d_all, kind="stable"):
+            cv2.fillConvexPoly(img, q_all[j], palette[c_all[j]], lineType=cv2.LINE_8, shift=_SHIFT)
+        if self.look.show_cockpit:
+            self._cockpit(img, state)
+        return img
+
+    def _treeline(self, img: np.ndarray, yaw: float, horizon: float) -> None:
+        u = np.arange(0, self.w + 1, max(1, self.w // 160), dtype=float)
+        az = yaw + np.arctan((u - self.cx) / self.fx)
+        ph = self._tree_phase
+        hgt = (
+            0.018
+            + 0.010 * np.sin(3 * az + ph[0])
+            + 0.007 * np.sin(7 * az + ph[1])
+            + 0.004 * np.sin(17 * az + ph[2])
+            + 0.003 * np.sin(41 * az + ph[3])
+        )
+        top = horizon - np.maximum(hgt, 0.004) * self.fx
+        poly = np.vstack([np.column_stack([u, top]), [[self.w, horizon + 2], [0, horizon + 2]]])
+        cv2.fillPoly(img, [(poly * _SCALE).astype(np.int32)], self.colours["trees"], lineType=cv2.LINE_8, shift=_SHIFT)
+
+    def _cockpit(self, img: np.ndarray, state: SimState) -> None:
+        """The car's nose and halo edges, fixed in the image (the game's cockpit view shows them)."""
+        w, h = self.w, self.h
+        c = self.colours["cockpit"]
+        nose = np.array([[0.44 * w, h], [0.47 * w, 0.86 * h], [0.53 * w, 0.86 * h], [0.56 * w, h]])
+        cv2.fillConvexPoly(img, (nose * _SCALE).astype(np.int32), c, lineType=cv2.LINE_8, shift=_SHIFT)
+        # Steering wheel hint: a bar that turns with the front wheels.
+        ang = -state.steer_angle * 3.0
+        cxw, cyw, r = 0.5 * w, 0.99 * h, 0.16 * w
+        dx, dy = math.cos(ang) * r, math.sin(ang) * r
+        p = np.array([[cxw - dx, cyw - dy], [cxw + dx, cyw + dy]])
+        thick = max(1, round(0.03 * h))
+        cv2.line(
+            img, tuple((p[0] * _SCALE).astype(int)), tuple((p[1] * _SCALE).astype(int)), c, thick, cv2.LINE_8, _SHIFT
+        )
