@@ -48,6 +48,7 @@ def register(subparsers) -> None:
     p.add_argument("--size", type=_size, default=(200, 66), help="model image size WIDTHxHEIGHT")
     p.add_argument("--val-fraction", type=float, default=0.2, help="share of recordings held out")
     p.add_argument("--val", nargs="*", default=None, help="names of the recordings to hold out")
+    p.add_argument("--max-slip", type=float, default=20.0, help="drop frames sliding more than this (degrees)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_label)
 
@@ -126,7 +127,7 @@ def _label(args) -> int:
     manifest = label(
         _recordings(args.recordings), args.out, horizon_s=args.horizon, num_points=args.points, order=args.order,
         image_size=(args.size[1], args.size[0]), val_fraction=args.val_fraction, val_recordings=args.val,
-        progress=not args.no_progress,
+        progress=not args.no_progress, max_slip_deg=args.max_slip,
     )  # fmt: skip
     print(f"dataset {args.out}: {manifest['num_frames']} frames, {manifest['counts']}")
     return 0

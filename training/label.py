@@ -165,7 +165,9 @@ def _resize(img: np.ndarray, h: int, w: int) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
-def label_recording(path: Path, horizon_s: float, num_points: int, image_size: tuple[int, int]) -> dict:
+def label_recording(
+    path: Path, horizon_s: float, num_points: int, image_size: tuple[int, int], max_slip_deg: float = 20.0
+) -> dict:
     """One recording → frames (N, H, W, 3) and label arrays for its frames whose horizon is covered."""
     from protocol.recording import RecordingError, open_recording
 
@@ -210,18 +212,33 @@ def label_recording(path: Path, horizon_s: float, num_points: int, image_size: t
     if not keep_idx:
         raise UsageError(f"{path}: no frame has {horizon_s} s of telemetry after it")
     idx = np.concatenate(keep_idx)
+    out = {k: np.concatenate([p[k] for p in parts]).astype(np.float32) for k in parts[0]}
+    # a car sliding sideways (a spin after a bad recovery) is no example to learn from
+    v0 = out["velocities"][:, 0]
+    slip = np.degrees(np.arctan2(np.abs(v0[:, 1]), v0[:, 0]))
+    ok = (slip <= max_slip_deg) | (out["speed"] < 3.0)
+    idx = idx[ok]
+    out = {k: v[ok] for k, v in out.items()}
+    seg_ids = [np.concatenate(seg_ids)[ok]]
+    dropped_slip = int((~ok).sum())
     from protocol.recording import decode_image
 
     frames = np.empty((len(idx), h, w, 3), np.uint8)
     for j, i in enumerate(idx):
         meta, data = images[i]
         frames[j] = _resize(decode_image(meta, data), h, w)
-    out = {k: np.concatenate([p[k] for p in parts]).astype(np.float32) for k in parts[0]}
     # a frame-id jump (dropped frames) also breaks the window contiguity
     fid = fids[idx]
     seg = np.concatenate(seg_ids)
     brk = np.concatenate([[0], np.cumsum((np.diff(fid) != 1) | (np.diff(seg) != 0))]).astype(np.int32)
-    out.update(frames=frames, session_time=ft_all[idx], capture_ns=capture_ns[idx], segment_local=brk, metadata=dict(rec.metadata))
+    out.update(
+        frames=frames,
+        session_time=ft_all[idx],
+        capture_ns=capture_ns[idx],
+        segment_local=brk,
+        metadata=dict(rec.metadata),
+        dropped_slip=dropped_slip,
+    )
     return out
 
 
@@ -235,6 +252,7 @@ def label(
     val_fraction: float = 0.2,
     val_recordings: list[str] | None = None,
     progress: bool = True,
+    max_slip_deg: float = 20.0,
 ) -> dict:
     """Label every recording and write one dataset; returns its manifest."""
     from protocol import bezier
@@ -252,7 +270,7 @@ def label(
         it = tqdm(recordings, desc="label", unit="rec")
     per = []
     for p in it:
-        per.append(label_recording(p, horizon_s, num_points, image_size))
+        per.append(label_recording(p, horizon_s, num_points, image_size, max_slip_deg))
     names = [str(p) for p in recordings]
     if val_recordings:
         val = [i for i, p in enumerate(recordings) if p.name in val_recordings or str(p) in val_recordings]
@@ -285,6 +303,8 @@ def label(
         "horizon_s": horizon_s,
         "label_times": "linspace(0, horizon_s, num_points)",
         "frame_rate_hz": float(np.median(rates)) if rates else 0.0,
+        "max_slip_deg": max_slip_deg,
+        "dropped_slip": int(sum(r["dropped_slip"] for r in per)),
         "split": {"by": "recording", "val_recordings": val, "val_names": [names[i] for i in val]},
         "counts": {
             "train": int(np.sum(~np.isin(arrays["recording"], val))),
