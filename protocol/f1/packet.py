@@ -8,7 +8,9 @@ are read straight from the buffer with precompiled ``struct`` unpackers at the d
 
 from __future__ import annotations
 
+import functools
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -86,15 +88,15 @@ class Layout:
         self.size = dtype.itemsize
         self.header_dtype = dtype.fields["header"][0]
         self.to_python = converter(dtype)
-        self._accessors: dict[Any, tuple[Any, int] | None] = {}
+        self._accessors: dict[Any, Callable[[Buffer], tuple] | None] = {}
         hf = self.header_dtype.fields
         self.off_session_uid = hf["session_uid"][1]
         self.off_session_time = hf["session_time"][1]
         self.off_frame = hf["frame_identifier"][1]
         self.off_player = hf["player_car_index"][1]
 
-    def accessor(self, key: Any) -> tuple[Any, int] | None:
-        """(unpack_from, offset) for a scalar leaf named by ``key``; None if not a scalar leaf."""
+    def accessor(self, key: Any) -> Callable[[Buffer], tuple] | None:
+        """unpack(buffer) -> (value,) for a scalar leaf named by ``key``; None if not a scalar leaf."""
         try:
             return self._accessors[key]
         except KeyError:
@@ -103,7 +105,7 @@ class Layout:
         dt, offset = self.dtype, 0
         if path and isinstance(path[0], str) and path[0] not in dt.names:
             path = ("header", *path) if path[0] in self.header_dtype.names else path
-        result: tuple[Any, int] | None = None
+        result: Callable[[Buffer], tuple] | None = None
         try:
             for part in path:
                 if isinstance(part, str):
@@ -123,7 +125,7 @@ class Layout:
             if dt.names is None and dt.subdtype is None:
                 s = _leaf_struct(dt)
                 if s is not None:
-                    result = (s.unpack_from, offset)
+                    result = functools.partial(s.unpack_from, offset=offset)
         except (KeyError, TypeError) as exc:
             raise KeyError(f"{self.name} ({self.packet_format}) has no field {key!r}") from exc
         self._accessors[key] = result
@@ -171,7 +173,7 @@ class Packet:
         """``packet["car_motion_data", 3, "world_position_x"]``: scalar leaves via struct, else numpy."""
         acc = self._acc.get(key) or self.layout.accessor(key)
         if acc is not None:
-            return acc[0](self.buffer, acc[1])[0]
+            return acc(self.buffer)[0]
         value: Any = self.data
         path = key if isinstance(key, tuple) else (key,)
         if isinstance(path[0], str) and path[0] not in self.layout.dtype.names:
@@ -271,7 +273,10 @@ def _reject(kind: RejectionKind, reason: str, size: int, fmt: int | None = None,
     return Rejection(kind, reason, size, fmt, pid)
 
 
-_FAST: dict[int, tuple[int, dict[int, Layout]]] = {f: (t.pid_offset, t.layouts) for f, t in _TABLES.items()}
+# format → (offset of packet_id, 256 slots indexed by packet id): a list index beats dict.get
+_FAST: dict[int, tuple[int, list[Layout | None]]] = {
+    f: (t.pid_offset, [t.layouts.get(i) for i in range(256)]) for f, t in _TABLES.items()
+}
 _new_object = object.__new__
 
 
@@ -282,7 +287,7 @@ def decode(datagram: Any) -> Packet | Rejection:
         if n > 28:
             entry = _FAST.get(datagram[0] | (datagram[1] << 8))
             if entry is not None:
-                lay = entry[1].get(datagram[entry[0]])
+                lay = entry[1][datagram[entry[0]]]
                 if lay is not None and lay.size == n:
                     pkt = _new_object(lay.cls)
                     pkt.buffer = datagram

@@ -476,7 +476,9 @@ def event_members(fmt: int) -> dict[str, tuple[str, np.dtype]]:
         ),
     )
     trap = [("vehicle_idx", U8), ("speed", F32)]
-    if fmt >= 2021:
+    if fmt == 2021:
+        trap += [("overall_fastest_in_session", U8), ("driver_fastest_in_session", U8)]
+    elif fmt >= 2022:
         trap += [("is_overall_fastest_in_session", U8), ("is_driver_fastest_in_session", U8)]
     if fmt >= 2022:
         trap += [("fastest_vehicle_idx_in_session", U8), ("fastest_speed_in_session", F32)]
