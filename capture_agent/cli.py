@@ -1,0 +1,356 @@
+"""``deepracing agent | record | replay | latency``: the capture agent's commands.
+
+Heavy imports (cv2, zenoh, mcap) happen inside the command functions so ``--help`` stays fast
+and nothing here pulls in torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from protocol.errors import UsageError
+
+
+def _agent_arguments(p: argparse.ArgumentParser) -> None:
+    from protocol.zenoh_config import add_zenoh_arguments
+
+    p.add_argument("--config", type=Path, metavar="FILE", help="TOML or JSON settings (below env and flags)")
+    p.add_argument("--car", help="car id (default 0)")
+    p.add_argument(
+        "--frame-source",
+        metavar="SPEC",
+        help="sim:INSTANCE | screen[:MONITOR] | window:TITLE | video:PATH | images:DIR | none (default sim:default)",
+    )
+    p.add_argument("--frame-size", metavar="WxH", help="model input size (default 200x66)")
+    p.add_argument("--roi", metavar="X,Y,W,H", help="crop this region of the source before resizing")
+    enc = p.add_mutually_exclusive_group()
+    enc.add_argument("--jpeg", dest="encoding", action="store_const", const="jpeg", help="publish/record JPEG frames")
+    enc.add_argument("--raw", dest="encoding", action="store_const", const="raw", help="raw RGB frames (default)")
+    p.add_argument("--jpeg-quality", type=int)
+    p.add_argument("--rate", dest="rate_hz", type=float, metavar="HZ", help="max frame rate (default: every frame)")
+    p.add_argument("--resize", choices=["fast", "area", "linear"], help="downscale method (default fast area-quality)")
+    p.add_argument("--loop", action="store_true", default=None, help="loop video/image sources and captures")
+    p.add_argument("--screen-backend", choices=["auto", "mss", "dxcam"])
+    p.add_argument("--udp-host", help="address to receive telemetry on (default 0.0.0.0)")
+    p.add_argument("--udp-port", type=int, help="game telemetry port (default 20777; 0 = any free port)")
+    p.add_argument("--no-udp", action="store_true", help="do not listen for UDP telemetry")
+    p.add_argument("--replay-capture", type=Path, metavar="PCAP", help="feed a pcap/pcapng capture as telemetry")
+    p.add_argument("--replay-speed", type=float, help="capture speed: 1 real time (default), 0 as fast as possible")
+    p.add_argument("--record", type=Path, metavar="FILE", help="record the session to an MCAP file")
+    p.add_argument("--joystick", metavar="SPEC", help="none | sim:INSTANCE | vjoy[:ID] | vigem | uinput (default none)")
+    p.add_argument("--deadman-ms", type=float, help="no command for this long → safe output (default 200)")
+    p.add_argument("--safe-brake", type=float, help="brake applied by the deadman (default 0.5)")
+    p.add_argument("--steer-left-scale", type=float, help="steering calibration for left turns")
+    p.add_argument("--steer-right-scale", type=float, help="steering calibration for right turns")
+    p.add_argument("--status-interval", dest="status_interval_s", type=float, metavar="S", help="status line period")
+    p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    add_zenoh_arguments(p)
+
+
+_PLAIN = (
+    "car",
+    "frame_source",
+    "frame_size",
+    "roi",
+    "encoding",
+    "jpeg_quality",
+    "rate_hz",
+    "resize",
+    "loop",
+    "screen_backend",
+    "udp_host",
+    "udp_port",
+    "replay_capture",
+    "replay_speed",
+    "record",
+    "joystick",
+    "status_interval_s",
+)
+
+
+def settings_from_args(args: argparse.Namespace):
+    """defaults < --config file < DEEPRACING_AGENT_* env < flags given on the command line."""
+    from capture_agent.config import load_settings, read_config_file
+
+    overrides: dict[str, Any] = {k: getattr(args, k) for k in _PLAIN if getattr(args, k, None) is not None}
+    if getattr(args, "no_udp", False):
+        overrides["udp_port"] = None
+    deadman = {k: v for k, v in (("timeout_ms", args.deadman_ms), ("safe_brake", args.safe_brake)) if v is not None}
+    calib = {
+        k: v
+        for k, v in (("left_scale", args.steer_left_scale), ("right_scale", args.steer_right_scale))
+        if v is not None
+    }
+    file_data = read_config_file(args.config) if args.config else {}
+    if deadman:
+        overrides["deadman"] = {**file_data.get("deadman", {}), **deadman}
+    if calib:
+        overrides["calibration"] = {**file_data.get("calibration", {}), **calib}
+    zenoh = {}
+    if args.mode != "peer":
+        zenoh["mode"] = args.mode
+    if args.connect:
+        zenoh["connect"] = args.connect
+    if args.listen:
+        zenoh["listen"] = args.listen
+    if args.multicast_scouting:
+        zenoh["multicast_scouting"] = True
+    if zenoh:
+        overrides["zenoh"] = {**file_data.get("zenoh", {}), **zenoh}
+    return load_settings(args.config, overrides)
+
+
+def _run_agent(settings, seconds: float | None, max_frames: int | None) -> int:
+    from capture_agent.agent import Agent
+
+    agent = Agent(settings)
+
+    def _stop(signum, _frame) -> None:
+        agent.log(f"signal {signal.Signals(signum).name}: stopping")
+        agent.stop()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        agent.start()
+        src = agent.source.describe() if agent.source else "no frame source"
+        udp = f"UDP {agent.listener.host}:{agent.listener.port}" if agent.listener else "no UDP"
+        agent.log(
+            f"agent car {settings.car}: {src}; {udp}"
+            + (f"; capture {settings.replay_capture}" if settings.replay_capture else "")
+            + (f"; recording {settings.record}" if settings.record else "")
+            + f"; joystick {settings.joystick}"
+        )
+        agent.run(seconds=seconds, max_frames=max_frames)
+    finally:
+        final = agent.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    agent.log("final: " + json.dumps(final, default=str))
+    if settings.record:
+        agent.log(f"recording closed: {settings.record}")
+    return 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    return _run_agent(settings_from_args(args), args.seconds, args.max_frames)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    settings = settings_from_args(args)
+    out = args.output or settings.record or Path("recordings") / time.strftime("session-%Y%m%d-%H%M%S.mcap")
+    settings = settings.model_copy(update={"record": Path(out)})
+    return _run_agent(settings, args.seconds, args.max_frames)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Republish a recording on Zenoh, paced by its log times (or as fast as possible)."""
+    import zenoh
+
+    from protocol import keys
+    from protocol.frame_codec import encode_frame
+    from protocol.recording import datagram_wire, open_recording
+    from protocol.zenoh_config import settings_from_args as zenoh_settings
+
+    rec = open_recording(args.file)
+    car = keys.check_car_id(args.car or rec.car_id)
+    speed = 0.0 if args.fast else args.speed
+    if speed < 0:
+        raise UsageError("--speed must be ≥ 0")
+    kinds = ["frame", "datagram", "telemetry"] + (["command"] if args.commands else [])
+    total = None
+    if rec.stats:
+        total = sum(int(rec.stats.get(f"{c}.written", 0)) for c in ("frame", "telemetry/raw", "telemetry", "command"))
+    session = zenoh.open(zenoh.Config.from_json5(zenoh_settings(args).to_json5()))
+    drop = {"congestion_control": zenoh.CongestionControl.DROP, "express": True}
+    pubs = {
+        "frame": session.declare_publisher(keys.frame(car), **drop),
+        "telemetry": session.declare_publisher(keys.telemetry(car), **drop),
+        "datagram": session.declare_publisher(keys.telemetry_raw(car), **drop),
+        "command": session.declare_publisher(keys.command(car)),
+    }
+    token = session.liveliness().declare_token(keys.alive("agent", car))
+    stopped = {"flag": False}
+
+    def _stop(*_: object) -> None:
+        stopped["flag"] = True
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    counts = dict.fromkeys(kinds, 0)
+    try:
+        from tqdm import tqdm
+
+        while True:
+            t_first = None
+            start = time.monotonic_ns()
+            bar = tqdm(total=total, unit="msg", desc=f"replay {Path(args.file).name}", disable=args.quiet)
+            for kind, t, value in rec.events(tuple(kinds)):
+                if stopped["flag"]:
+                    break
+                if t_first is None:
+                    t_first = t
+                if speed > 0:
+                    due = start + int((t - t_first) / speed)
+                    left = due - time.monotonic_ns()
+                    if left > 0:
+                        time.sleep(left / 1e9)
+                now = time.monotonic_ns()
+                if kind == "frame":
+                    meta, data = value
+                    meta = meta.model_copy(
+                        update={"car_id": car, **({} if args.keep_times else {"capture_time_ns": now})}
+                    )
+                    pubs["frame"].put(encode_frame(meta, data))
+                elif kind == "datagram":
+                    pubs["datagram"].put(datagram_wire(t if args.keep_times else now, value))
+                elif kind == "telemetry":
+                    upd = {"car_id": car, **({} if args.keep_times else {"receive_time_ns": now})}
+                    pubs["telemetry"].put(value.model_copy(update=upd).to_bytes())
+                elif kind == "command":
+                    pubs["command"].put(value.model_copy(update={"car_id": car}).to_bytes())
+                counts[kind] += 1
+                bar.update()
+            bar.close()
+            if not args.loop or stopped["flag"]:
+                break
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        token.undeclare()
+        session.close()
+    if rec.complete is False:
+        print(f"note: {args.file} has no footer (cut short); replayed up to its last complete chunk", file=sys.stderr)
+    print(json.dumps({"replayed": counts, "car": car}))
+    return 0
+
+
+def cmd_latency_ramp(args: argparse.Namespace) -> int:
+    from capture_agent.joystick import open_backend
+    from capture_agent.latency import SteerRecorder, ramp_test
+    from capture_agent.telemetry.pipeline import TelemetryPipeline
+    from capture_agent.telemetry.udp import UdpListener
+
+    if args.joystick == "none":
+        raise UsageError("the ramp test needs a joystick backend: --joystick sim:INSTANCE | vjoy | vigem | uinput")
+    backend = open_backend(args.joystick)
+    recorder = SteerRecorder()
+    pipeline = TelemetryPipeline()
+    pipeline.packet_listeners.append(recorder.on_packet)
+    pipeline.start()
+    listener = UdpListener(pipeline.submit, args.udp_host, args.udp_port).start()
+    print(f"ramp test: {args.joystick} → telemetry on UDP {listener.port}", file=sys.stderr)
+    try:
+        report = ramp_test(
+            backend,
+            recorder,
+            rate_per_s=args.rate,
+            amplitude=args.amplitude,
+            repeats=args.repeats,
+            progress=lambda k, n: print(f"  ramp {k}/{n}", file=sys.stderr),
+        )
+    finally:
+        listener.stop()
+        pipeline.stop()
+        backend.apply(0.0, 0.0, 0.0)
+        backend.close()
+    out = report.as_dict()
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    if report.lag_ms is None:
+        print(json.dumps(out), file=sys.stderr)
+        raise UsageError(
+            f"no usable telemetry steering came back ({report.telemetry_samples} samples): is the game/simulator "
+            f"sending to UDP port {listener.port} and reading {args.joystick}?"
+        )
+    for r in report.repeats:
+        side = "left" if r.direction > 0 else "right"
+        print(f"  {side:5s} lag {r.lag_ms:7.2f} ms  gain {r.gain:.3f}  r² {r.r2:.5f}  n={r.samples}")
+    print(f"joystick → telemetry lag {report.lag_ms:.2f} ms (spread {report.lag_ms_spread:.2f} ms; paper 26.79 ms)")
+    return 0
+
+
+def cmd_latency_clock(args: argparse.Namespace) -> int:
+    from capture_agent.latency import clock_report
+
+    rep, info = clock_report(
+        port=args.udp_port,
+        host=args.udp_host,
+        seconds=args.seconds,
+        send_capture=args.send_capture,
+        capture_seconds=args.capture_seconds,
+        progress=None,
+    )
+    if rep is None:
+        raise UsageError(f"too little telemetry on UDP {info['port']} ({info['received']} datagrams) to fit a clock")
+    out = {**rep.as_dict(), **info}
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    r = rep.residual_ms
+    ri = rep.inlier_residual_ms
+    print(f"datagrams {info['received']} ({info['garbage']} garbage), fit samples {rep.n} ({rep.inliers} inliers)")
+    print(f"slope {rep.slope:.8f} (|1 - slope| = {abs(1 - rep.slope):.2e}; paper 0.99999)  r² {rep.r2:.8f}")
+    print(f"intercept {rep.intercept:.6f} s  envelope offset {rep.envelope_offset_ms:.3f} ms")
+    print(f"|residual| ms all: p50 {r['p50']:.3f} p90 {r['p90']:.3f} p99 {r['p99']:.3f} max {r['max']:.3f}")
+    print(f"|residual| ms inliers: p50 {ri['p50']:.3f} p90 {ri['p90']:.3f} p99 {ri['p99']:.3f} max {ri['max']:.3f}")
+    return 0
+
+
+def register(subparsers) -> None:
+    a = subparsers.add_parser(
+        "agent",
+        help="capture frames + telemetry, publish on Zenoh, apply joystick commands",
+        description="The capture agent. Settings: defaults < --config < DEEPRACING_AGENT_* env < flags.",
+    )
+    _agent_arguments(a)
+    a.set_defaults(func=cmd_agent)
+
+    r = subparsers.add_parser("record", help="run the agent with recording to MCAP on", description=cmd_record.__doc__)
+    r.add_argument("output", nargs="?", type=Path, help="MCAP file (default recordings/session-<time>.mcap)")
+    _agent_arguments(r)
+    r.set_defaults(func=cmd_record)
+
+    from protocol.zenoh_config import add_zenoh_arguments
+
+    p = subparsers.add_parser("replay", help="republish a recording on Zenoh", description=cmd_replay.__doc__)
+    p.add_argument("file", type=Path, help="an MCAP recording")
+    p.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument("--speed", type=float, default=1.0, help="time factor (default 1 = real time)")
+    p.add_argument("--car", help="publish as this car id (default: the recording's)")
+    p.add_argument("--commands", action="store_true", help="also republish recorded commands")
+    p.add_argument("--keep-times", action="store_true", help="keep recorded time stamps (default: stamp now)")
+    p.add_argument("--loop", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_replay)
+
+    lat = subparsers.add_parser("latency", help="joystick ramp test and clock-sync report")
+    lsub = lat.add_subparsers(dest="latency_command", metavar="TEST")
+    ramp = lsub.add_parser("ramp", help="the paper's joystick → telemetry ramp test")
+    ramp.add_argument("--joystick", required=True, metavar="SPEC", help="sim:INSTANCE | vjoy[:ID] | vigem | uinput")
+    ramp.add_argument("--udp-host", default="0.0.0.0")
+    ramp.add_argument("--udp-port", type=int, default=20777)
+    ramp.add_argument("--rate", type=float, default=1.0, help="steering ramp rate (full scale per second)")
+    ramp.add_argument("--amplitude", type=float, default=0.8)
+    ramp.add_argument("--repeats", type=int, default=4)
+    ramp.add_argument("--json", type=Path, help="write the report here")
+    ramp.set_defaults(func=cmd_latency_ramp)
+    clock = lsub.add_parser("clock", help="clock-sync report (slope, intercept, r², residuals)")
+    clock.add_argument("--udp-host", default="0.0.0.0")
+    clock.add_argument("--udp-port", type=int, default=20777)
+    clock.add_argument("--seconds", type=float, default=20.0, help="how long to listen")
+    clock.add_argument("--send-capture", type=Path, metavar="PCAP", help="send this capture to the port in real time")
+    clock.add_argument("--capture-seconds", type=float, help="send only the first seconds of the capture")
+    clock.add_argument("--json", type=Path, help="write the report here")
+    clock.set_defaults(func=cmd_latency_clock)
+
+    def _latency_help(args: argparse.Namespace) -> int:
+        lat.print_help()
+        return 2
+
+    lat.set_defaults(func=_latency_help)

@@ -1,0 +1,95 @@
+"""Apply commands to a backend, and fail safe when they stop coming.
+
+The watchdog thread sleeps until exactly ``last command + timeout`` (not a polling tick), so the
+deadman fires at the timeout plus scheduling noise: no command for 200 ms → steering centred,
+throttle 0, brake at the configured safe value. Until the first command the output is safe too.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from capture_agent.joystick.base import Calibration, JoystickBackend
+from protocol.messages import Command
+
+
+class DeadmanSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    timeout_ms: float = Field(default=200.0, gt=0.0, description="no command for this long → safe output")
+    safe_steer: float = Field(default=0.0, ge=-1.0, le=1.0)
+    safe_throttle: float = Field(default=0.0, ge=0.0, le=1.0)
+    safe_brake: float = Field(default=0.5, ge=0.0, le=1.0)
+    repeat_ms: float = Field(default=100.0, gt=0.0, description="re-apply the safe output this often while tripped")
+
+
+class CommandApplier:
+    """Commands in (any thread), calibrated device writes out, deadman in its own thread."""
+
+    def __init__(
+        self, backend: JoystickBackend, calibration: Calibration | None = None, deadman: DeadmanSettings | None = None
+    ):
+        self.backend = backend
+        self.calibration = calibration or Calibration()
+        self.deadman = deadman or DeadmanSettings()
+        self.applied = 0
+        self.trips = 0
+        self.tripped = True
+        self.last_command: Command | None = None
+        self.last_command_ns = 0
+        self.last_trip_ns = 0  # when the deadman last fired (monotonic ns)
+        self.last_output: tuple[float, float, float] | None = None
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._stop = False
+        self._apply_safe(new_step=False)
+        self._thread = threading.Thread(target=self._watch, name="deadman", daemon=True)
+        self._thread.start()
+
+    def _apply_safe(self, new_step: bool) -> None:
+        d = self.deadman
+        out = (d.safe_steer, d.safe_throttle, d.safe_brake)  # safe values bypass calibration on purpose
+        self.backend.apply(*out, new_step=new_step)
+        self.last_output = out
+
+    def command(self, cmd: Command, receive_time_ns: int | None = None) -> None:
+        """Apply one command now and re-arm the deadman."""
+        t = time.monotonic_ns() if receive_time_ns is None else receive_time_ns
+        out = self.calibration.apply(cmd.steer, cmd.throttle, cmd.brake)
+        with self._lock:
+            self.backend.apply(*out, new_step=True)
+            self.last_output = out
+            self.last_command, self.last_command_ns = cmd, t
+            self.applied += 1
+            self.tripped = False
+            self._wake.notify()
+
+    def _watch(self) -> None:
+        timeout_ns = int(self.deadman.timeout_ms * 1e6)
+        repeat_s = self.deadman.repeat_ms / 1e3
+        with self._lock:
+            while not self._stop:
+                if self.tripped:
+                    self._wake.wait(timeout=repeat_s)
+                    if self.tripped and not self._stop:
+                        self._apply_safe(new_step=False)
+                    continue
+                left = self.last_command_ns + timeout_ns - time.monotonic_ns()
+                if left > 0:
+                    self._wake.wait(timeout=left / 1e9)
+                    continue
+                self._apply_safe(new_step=False)
+                self.tripped = True
+                self.trips += 1
+                self.last_trip_ns = time.monotonic_ns()
+
+    def close(self) -> None:
+        with self._lock:
+            self._stop = True
+            self._wake.notify()
+        self._thread.join(timeout=2.0)
+        with self._lock:
+            self._apply_safe(new_step=False)
+        self.backend.close()

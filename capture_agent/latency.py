@@ -1,0 +1,200 @@
+"""Latency tools: the paper's joystick ramp test and the clock-sync report.
+
+Ramp test (paper §5): ramp the steering at a fixed rate through a joystick backend, record the
+game's telemetry steering against the agent clock, fit a line to the linear part, and report
+where it crosses zero relative to the ramp's start — the x-intercept is the joystick → game →
+telemetry lag. Each repeat ramps one way from centre; repeats alternate left and right.
+
+Clock report: listen to the game's telemetry for a while (optionally sending a capture to the
+port in real time) and report the online clock sync's fit: slope, intercept, r², residuals.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from capture_agent.joystick.base import JoystickBackend
+from protocol.clock import ClockReport, ClockSync
+
+
+@dataclass
+class RampResult:
+    direction: int  # +1 left, -1 right
+    lag_ms: float  # x-intercept of telemetry steer vs time, from the ramp start
+    gain: float  # telemetry slope / commanded slope (steering calibration)
+    r2: float
+    samples: int
+
+
+@dataclass
+class RampReport:
+    rate_per_s: float
+    amplitude: float
+    repeats: list[RampResult] = field(default_factory=list)
+    lag_ms: float | None = None  # median over repeats
+    lag_ms_spread: float | None = None  # max - min over repeats
+    telemetry_samples: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class SteerRecorder:
+    """Collect (receive ns, steer +1 = left) of the player car from CAR_TELEMETRY packets."""
+
+    def __init__(self) -> None:
+        self.t: list[int] = []
+        self.steer: list[float] = []
+        self._lock = threading.Lock()
+
+    def on_packet(self, t: int, pkt) -> None:
+        from protocol import f1
+
+        if pkt.packet_id != f1.PacketId.CAR_TELEMETRY:
+            return
+        idx = pkt.player_car_index
+        if idx >= 22:
+            return
+        s = -float(pkt["car_telemetry_data", idx, "steer"])  # game: +1 = right
+        with self._lock:
+            self.t.append(t)
+            self.steer.append(s)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            return np.array(self.t, np.int64), np.array(self.steer, np.float64)
+
+
+def _hold(backend: JoystickBackend, steer: float, seconds: float, period_s: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        backend.apply(steer, 0.0, 0.0)
+        time.sleep(period_s)
+
+
+def fit_ramp(
+    t_ns: np.ndarray, steer: np.ndarray, t0_ns: int, direction: int, rate: float, amplitude: float, end_ns: int
+):
+    """Fit steer = a + b·(t − t0) on the ramp's linear part; returns RampResult or None."""
+    lo, hi = 0.1 * amplitude, 0.9 * amplitude
+    m = (t_ns >= t0_ns) & (t_ns <= end_ns) & (direction * steer >= lo) & (direction * steer <= hi)
+    if m.sum() < 4:
+        return None
+    x = (t_ns[m] - t0_ns) / 1e9
+    y = direction * steer[m]
+    b, a = np.polyfit(x, y, 1)
+    pred = a + b * x
+    ss = float(((y - y.mean()) ** 2).sum())
+    r2 = 1.0 - float(((y - pred) ** 2).sum()) / ss if ss > 0 else 0.0
+    return RampResult(direction, float(-a / b * 1e3), float(b / rate), r2, int(m.sum()))
+
+
+def ramp_test(
+    backend: JoystickBackend,
+    steer_samples: SteerRecorder,
+    rate_per_s: float = 1.0,
+    amplitude: float = 0.8,
+    repeats: int = 4,
+    settle_s: float = 0.5,
+    period_s: float = 0.001,
+    progress=None,
+) -> RampReport:
+    """Drive ``backend`` through ramps while ``steer_samples`` collects the telemetry."""
+    if not 0 < amplitude <= 1.0 or rate_per_s <= 0:
+        raise ValueError("amplitude must be in (0, 1] and rate > 0")
+    report = RampReport(rate_per_s, amplitude)
+    ramp_s = amplitude / rate_per_s
+    plan: list[tuple[int, int, int]] = []
+    for k in range(repeats):
+        direction = 1 if k % 2 == 0 else -1
+        _hold(backend, 0.0, settle_s, period_s)
+        t0 = time.monotonic_ns()
+        while True:
+            now = time.monotonic_ns()
+            v = rate_per_s * (now - t0) / 1e9
+            if v >= amplitude:
+                break
+            backend.apply(direction * v, 0.0, 0.0)
+            time.sleep(period_s)
+        end = time.monotonic_ns()
+        _hold(backend, direction * amplitude, 0.25, period_s)
+        plan.append((t0, direction, end))
+        if progress is not None:
+            progress(k + 1, repeats)
+    _hold(backend, 0.0, settle_s, period_s)
+    t_ns, steer = steer_samples.arrays()
+    report.telemetry_samples = int(t_ns.size)
+    for t0, direction, end in plan:
+        # telemetry of the ramp may arrive up to the lag after the last write: allow 0.5 s
+        r = fit_ramp(t_ns, steer, t0, direction, rate_per_s, amplitude, end + int(0.5e9))
+        if r is not None:
+            report.repeats.append(r)
+    del ramp_s
+    if report.repeats:
+        lags = [r.lag_ms for r in report.repeats]
+        report.lag_ms = float(np.median(lags))
+        report.lag_ms_spread = float(max(lags) - min(lags))
+    return report
+
+
+def clock_report(
+    port: int = 20777,
+    host: str = "0.0.0.0",
+    seconds: float = 20.0,
+    send_capture: str | Path | None = None,
+    capture_seconds: float | None = None,
+    sync: ClockSync | None = None,
+    progress=None,
+) -> tuple[ClockReport | None, dict]:
+    """Listen on UDP for ``seconds`` (or until a sent capture ends) and report the clock fit."""
+    from capture_agent.telemetry.pipeline import TelemetryPipeline
+    from capture_agent.telemetry.udp import UdpListener
+
+    sync = sync or ClockSync(window_s=3600.0, max_points=200_000, refit_every=256)
+    pipeline = TelemetryPipeline(clock=sync).start()
+    listener = UdpListener(pipeline.submit, host, port).start()
+    info: dict = {"port": listener.port}
+    sender = None
+    sent = {"n": 0}
+    try:
+        if send_capture is not None:
+            from capture_agent.telemetry.replay import load_capture
+            from capture_agent.telemetry.replay import send_capture as _send
+
+            data = load_capture(send_capture, capture_seconds)
+            if not data:
+                raise ValueError(f"{send_capture} holds no timed datagrams")
+
+            def _run() -> None:
+                sent["n"], _ = _send(data, "127.0.0.1", listener.port, 1.0)
+
+            sender = threading.Thread(target=_run, name="capture-sender", daemon=True)
+            sender.start()
+            seconds = max(seconds, data[-1][0] - data[0][0] + 0.5) if capture_seconds is None else seconds
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if sender is not None and not sender.is_alive():
+                break
+            time.sleep(0.1)
+            if progress is not None:
+                progress(listener.received)
+        if sender is not None:
+            sender.join(timeout=seconds + 5)
+        time.sleep(0.1)
+        pipeline.drain(5.0)
+    finally:
+        listener.stop()
+        pipeline.stop()
+    info.update(
+        received=listener.received,
+        sent=sent["n"],
+        decoded=pipeline.decoded,
+        garbage=pipeline.garbage,
+        kernel_drops=None,
+    )
+    return sync.report(), info

@@ -1,0 +1,97 @@
+"""The agent's Zenoh side: frames, telemetry and raw datagrams out, commands in, a liveliness token.
+
+Frames go out with congestion control DROP and ``express`` (no batching): a slow or absent
+consumer makes Zenoh drop a frame instead of blocking the capture loop. Telemetry and raw
+datagrams use DROP too — the recording, not the network, is the lossless copy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from protocol import keys
+from protocol.frame_codec import encode_frame
+from protocol.messages import Command, FrameMeta, Telemetry
+from protocol.zenoh_config import ZenohSettings
+
+_TS = struct.Struct("<Q")
+
+
+class AgentPublisher:
+    """Open a Zenoh session for one car and declare everything the agent publishes."""
+
+    def __init__(self, settings: ZenohSettings, car: str = "0", session=None):
+        import zenoh
+
+        self._zenoh = zenoh
+        self.car = keys.check_car_id(car)
+        self._own_session = session is None
+        try:
+            self.session = session or zenoh.open(zenoh.Config.from_json5(settings.to_json5()))
+        except zenoh.ZError as exc:
+            from protocol.errors import UsageError
+
+            raise UsageError(
+                f"cannot open the Zenoh session ({settings.mode}, connect={settings.connect}): {exc}"
+            ) from None
+        fast = {"congestion_control": zenoh.CongestionControl.DROP, "express": True}
+        self._frame = self.session.declare_publisher(keys.frame(car), priority=zenoh.Priority.INTERACTIVE_HIGH, **fast)
+        self._tel = self.session.declare_publisher(
+            keys.telemetry(car), priority=zenoh.Priority.INTERACTIVE_HIGH, **fast
+        )
+        self._raw = self.session.declare_publisher(keys.telemetry_raw(car), priority=zenoh.Priority.DATA, **fast)
+        self._token = self.session.liveliness().declare_token(keys.alive("agent", car))
+        self._subs: list = []
+        self._lock = threading.Lock()  # zenoh publishers are thread-safe; this guards counters only
+        self.frames = self.telemetry_count = self.raw_count = 0
+        self.errors = 0
+
+    def frame(self, meta: FrameMeta, image: np.ndarray | bytes) -> None:
+        self._frame.put(encode_frame(meta, image))
+        self.frames += 1
+
+    def telemetry(self, t: Telemetry) -> None:
+        self._tel.put(t.to_bytes())
+        self.telemetry_count += 1
+
+    def raw(self, receive_time_ns: int, payload: bytes) -> None:
+        self._raw.put(_TS.pack(receive_time_ns) + payload)
+        self.raw_count += 1
+
+    def frame_subscribers(self) -> bool:
+        """Whether anyone listens to this car's frames (publisher matching status)."""
+        return bool(self._frame.matching_status.matching)
+
+    def on_command(
+        self, callback: Callable[[Command, int], None], on_error: Callable[[str], None] | None = None
+    ) -> None:
+        """Call ``callback(command, receive_time_ns)`` for each Command on keys.command(car)."""
+        import time
+
+        def _handle(sample) -> None:
+            t = time.monotonic_ns()
+            try:
+                cmd = Command.from_bytes(sample.payload.to_bytes())
+            except ValueError as exc:
+                self.errors += 1
+                if on_error is not None:
+                    on_error(f"bad command on {sample.key_expr}: {exc}")
+                return
+            callback(cmd, t)
+
+        self._subs.append(self.session.declare_subscriber(keys.command(self.car), _handle))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._subs.clear()
+        for ent in (self._token, self._frame, self._tel, self._raw):
+            with contextlib.suppress(Exception):  # already closed with the session
+                ent.undeclare()
+        if self._own_session:
+            self.session.close()

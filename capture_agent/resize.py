@@ -1,0 +1,165 @@
+"""Crop to a region of interest and shrink to the model input with area quality, fast.
+
+``cv2.resize(..., INTER_AREA)`` costs ≈ 3–4 ms for 1280×720 → 200×66 because the factors
+(6.4, 10.9) are not integers and OpenCV falls back to its generic area path. Area resampling
+by an *integer* factor, and bilinear resampling by *exactly* ½ (which is a 2×2 box mean), are
+fast paths. So the plan per axis is:
+
+1. halve (exact 2-tap box) while the linear step that follows stays mild,
+2. a mild bilinear step (factor < 1.25) onto an integer multiple ``k`` of the target,
+3. an integer-factor INTER_AREA (a k-box mean) onto the target.
+
+For 1280×720 → 200×66 that is 640×360 → 600×330 → 200×66: ≈ 0.5–0.9 ms instead of ≈ 3–4 ms,
+mean absolute difference from the exact INTER_AREA result ≈ 0.5 grey level (max ≈ 10) — see
+benchmarks/bench_agent.py, which measures both in the same run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MAX_LINEAR_FACTOR = 1.25
+
+
+@dataclass(frozen=True, slots=True)
+class Roi:
+    """Region of interest in source pixels: x, y of the top-left corner, width, height."""
+
+    x: int
+    y: int
+    width: int
+    height: int
+
+    @classmethod
+    def parse(cls, text: str) -> Roi:
+        """``X,Y,W,H`` (pixels) → Roi; raises ValueError naming the problem."""
+        parts = text.replace("x", ",").split(",")
+        try:
+            x, y, w, h = (int(p) for p in parts)
+        except ValueError:
+            raise ValueError(f"ROI {text!r} is not X,Y,W,H in pixels (e.g. 0,180,1280,420)") from None
+        if x < 0 or y < 0 or w <= 0 or h <= 0:
+            raise ValueError(f"ROI {text!r}: x, y must be ≥ 0 and width, height > 0")
+        return cls(x, y, w, h)
+
+    def clip(self, width: int, height: int) -> Roi:
+        if self.x + self.width > width or self.y + self.height > height:
+            raise ValueError(f"ROI {self} does not fit in a {width}x{height} source")
+        return self
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``WxH`` → (width, height)."""
+    try:
+        w, h = (int(p) for p in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size {text!r} is not WIDTHxHEIGHT (e.g. 200x66)") from None
+    if not (0 < w <= 8192 and 0 < h <= 8192):
+        raise ValueError(f"size {text!r} out of range")
+    return w, h
+
+
+def _axis_plan(src: int, dst: int) -> tuple[int, int, int]:
+    """(halvings, intermediate size, integer factor k) for one axis."""
+    if src <= dst:
+        return 0, dst, 1
+    best = (0, dst * max(1, src // dst), max(1, src // dst))
+    n = 0
+    size = src
+    while size // 2 >= dst:
+        n += 1
+        size //= 2
+        k = size // dst
+        if size / (dst * k) <= MAX_LINEAR_FACTOR:
+            best = (n, dst * k, k)
+    n, inter, k = best
+    if n == 0 and src / inter > MAX_LINEAR_FACTOR:  # no halving helps: a generic area resize is the honest option
+        return 0, 0, 0
+    return best
+
+
+class AreaResizer:
+    """Reusable plan for one (source ROI size → target size) pair; call it per frame."""
+
+    def __init__(self, src_size: tuple[int, int], dst_size: tuple[int, int], method: str = "fast"):
+        import cv2
+
+        self._cv2 = cv2
+        self.src_size, self.dst_size, self.method = src_size, dst_size, method
+        if method not in ("fast", "area", "linear"):
+            raise ValueError(f"resize method {method!r} is not fast, area or linear")
+        (sw, sh), (dw, dh) = src_size, dst_size
+        self._nx, self._ix, self._kx = _axis_plan(sw, dw)
+        self._ny, self._iy, self._ky = _axis_plan(sh, dh)
+        self._generic = self._kx == 0 or self._ky == 0 or sw < dw or sh < dh
+
+    def describe(self) -> str:
+        if self.method != "fast":
+            return f"cv2 INTER_{self.method.upper()} {self.src_size} → {self.dst_size}"
+        if self._generic:
+            return f"cv2 INTER_AREA {self.src_size} → {self.dst_size} (no fast plan)"
+        return (
+            f"halve x{self._nx}/y{self._ny}, bilinear → {self._ix}x{self._iy}, "
+            f"area ÷{self._kx}x{self._ky} → {self.dst_size[0]}x{self.dst_size[1]}"
+        )
+
+    def __call__(self, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        cv2 = self._cv2
+        dw, dh = self.dst_size
+        if image.shape[1] == dw and image.shape[0] == dh:
+            if out is None:
+                return image.copy()
+            np.copyto(out, image)
+            return out
+        if self.method == "linear":
+            return cv2.resize(image, (dw, dh), dst=out, interpolation=cv2.INTER_LINEAR)
+        if self.method == "area" or self._generic:
+            return cv2.resize(image, (dw, dh), dst=out, interpolation=cv2.INTER_AREA)
+        img = image
+        nx, ny = self._nx, self._ny
+        while nx or ny:
+            fx, fy = (0.5 if nx else 1.0), (0.5 if ny else 1.0)
+            w = img.shape[1] // 2 if nx else img.shape[1]
+            h = img.shape[0] // 2 if ny else img.shape[0]
+            if (img.shape[1] % 2 and nx) or (img.shape[0] % 2 and ny):  # odd size: drop the last column/row
+                img = img[: h * 2 if ny else img.shape[0], : w * 2 if nx else img.shape[1]]
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR, fx=fx, fy=fy)
+            nx, ny = max(0, nx - 1), max(0, ny - 1)
+        if img.shape[1] != self._ix or img.shape[0] != self._iy:
+            img = cv2.resize(img, (self._ix, self._iy), interpolation=cv2.INTER_LINEAR)
+        return cv2.resize(img, (dw, dh), dst=out, interpolation=cv2.INTER_AREA)
+
+
+class FrameProcessor:
+    """ROI crop + area resize + colour order fix-up, done once at the source."""
+
+    def __init__(self, dst_size: tuple[int, int], roi: Roi | None = None, method: str = "fast"):
+        self.dst_size, self.roi, self.method = dst_size, roi, method
+        self._resizer: AreaResizer | None = None
+        self._src: tuple[int, int] | None = None
+
+    def crop(self, image: np.ndarray) -> np.ndarray:
+        if self.roi is None:
+            return image
+        r = self.roi.clip(image.shape[1], image.shape[0])
+        return image[r.y : r.y + r.height, r.x : r.x + r.width]
+
+    def __call__(self, image: np.ndarray, out: np.ndarray | None = None, bgr: bool = False) -> np.ndarray:
+        """Source image (H×W×3 RGB, or BGR/BGRA with ``bgr=True``) → target-size RGB uint8."""
+        img = self.crop(image)
+        size = (img.shape[1], img.shape[0])
+        if self._resizer is None or size != self._src:
+            self._resizer = AreaResizer(size, self.dst_size, self.method)
+            self._src = size
+        if bgr or img.shape[2] == 4:
+            import cv2
+
+            small = self._resizer(img)
+            code = cv2.COLOR_BGRA2RGB if small.shape[2] == 4 else cv2.COLOR_BGR2RGB
+            return cv2.cvtColor(small, code, dst=out)
+        return self._resizer(img, out)
+
+    def describe(self) -> str:
+        return self._resizer.describe() if self._resizer else f"→ {self.dst_size[0]}x{self.dst_size[1]}"

@@ -1,0 +1,104 @@
+"""The simulator's screen (protocol.shm.ScreenBuffer): poll for a new frame counter, shrink in place.
+
+The fast path resizes straight out of shared memory under the buffer's seqlock (retrying if the
+simulator wrote meanwhile), which saves copying the full 1280×720 frame (≈ 0.2–0.3 ms) before
+shrinking it; it falls back to ``ScreenBuffer.read`` if the buffer's layout is not the known one.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from capture_agent.resize import FrameProcessor
+from capture_agent.sources.base import CapturedFrame, FrameSource
+
+
+class SimScreenSource(FrameSource):
+    name = "sim"
+
+    def __init__(
+        self,
+        instance: str,
+        processor: FrameProcessor,
+        rate_hz: float | None = None,
+        poll_s: float = 0.0005,
+        open_timeout_s: float = 10.0,
+    ):
+        super().__init__(processor, rate_hz)
+        self.instance, self.poll_s, self.open_timeout_s = instance, poll_s, open_timeout_s
+        self._buf = None
+        self._last_counter = 0
+        self._full: np.ndarray | None = None
+        self.torn_retries = 0
+
+    def _open(self, deadline: float) -> bool:
+        from protocol.shm import ScreenBuffer
+
+        while self._buf is None:
+            try:
+                self._buf = ScreenBuffer(self.instance)
+            except FileNotFoundError:
+                if time.monotonic() >= deadline:
+                    return False
+                time.sleep(0.05)
+        return True
+
+    def wait_open(self, timeout_s: float | None = None) -> None:
+        """Block until the simulator's screen exists; FileNotFoundError naming it otherwise."""
+        if not self._open(time.monotonic() + (self.open_timeout_s if timeout_s is None else timeout_s)):
+            from protocol.shm import screen_name
+
+            raise FileNotFoundError(
+                f"no simulator screen {screen_name(self.instance)!r}: is `deepracing sim --screen {self.instance}` running?"
+            )
+
+    def read(self, timeout_s: float = 1.0) -> CapturedFrame | None:
+        deadline = time.monotonic() + timeout_s
+        if not self._open(deadline):
+            return None
+        buf = self._buf
+        while True:
+            counter = buf.frame_counter
+            if counter != self._last_counter:
+                now = time.monotonic_ns()
+                if self._due(now):
+                    frame = self._grab(now)
+                    if frame is not None:
+                        if self._last_counter and frame.source_index > self._last_counter + 1:
+                            self.skipped += frame.source_index - self._last_counter - 1
+                        self._last_counter = frame.source_index
+                        return frame
+                else:
+                    self._last_counter = counter  # rate-limited: deliberately not taken
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(self.poll_s)
+
+    def _grab(self, now_ns: int) -> CapturedFrame | None:
+        buf = self._buf
+        header = getattr(buf, "_header", None)
+        pixels = getattr(buf, "_pixels", None)
+        if header is not None and pixels is not None:
+            for _ in range(20):
+                s0 = int(header["seq"])
+                if s0 & 1:
+                    continue
+                counter = int(header["frame_counter"])
+                sim_time = float(header["sim_time"])
+                small = self.processor(pixels)  # reads shared memory directly
+                if int(header["seq"]) == s0:
+                    return CapturedFrame(small, now_ns, counter, sim_time)
+                self.torn_retries += 1
+        if self._full is None:
+            self._full = np.empty((buf.height, buf.width, buf.channels), np.uint8)
+        shot = buf.read(out=self._full)
+        if shot is None:
+            return None
+        return CapturedFrame(self.processor(shot.image), now_ns, shot.frame_counter, shot.sim_time)
+
+    def close(self) -> None:
+        if self._buf is not None:
+            self._buf.close()
+            self._buf = None

@@ -1,0 +1,137 @@
+"""Captured game telemetry (pcap/pcapng via protocol.f1.read_capture), replayed in real time.
+
+Two ways in: :class:`CaptureFeeder` feeds the agent's pipeline in-process (``--replay-capture``),
+stamping each datagram with the agent clock when it is due; :func:`send_capture` sends it to a
+UDP port as the game would (tests, benchmarks, latency tools). Pacing sleeps until ≈ 1 ms before
+a datagram is due and spins the rest, so the send times follow the capture to ≈ 0.1 ms.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+SPIN_NS = 1_000_000
+
+
+def _wait_until(deadline_ns: int) -> None:
+    while True:
+        left = deadline_ns - time.monotonic_ns()
+        if left <= 0:
+            return
+        if left > SPIN_NS:
+            time.sleep((left - SPIN_NS) / 1e9)
+
+
+def load_capture(
+    path: str | Path, seconds: float | None = None, pace: str = "session", skip_zero_session_time: bool = True
+) -> list[tuple[float, bytes]]:
+    """(time s, payload) of a capture in send order, optionally only its first ``seconds``.
+
+    ``pace="session"`` (default) orders and times datagrams by their own session time, which is
+    when the game sent them — capture files may hold the packet types one after another and
+    time stamps that say nothing (ours do). Datagrams at session time 0 (before the session
+    clock runs) carry no timing and are skipped unless ``skip_zero_session_time`` is False;
+    undecodable ones keep the time of the datagram before them. ``pace="capture"`` uses the
+    capture's own time stamps and order.
+    """
+    from protocol import f1
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no capture file at {p}")
+    if pace not in ("session", "capture"):
+        raise ValueError(f"pace {pace!r} is not 'session' or 'capture'")
+    items: list[tuple[float, int, bytes]] = []
+    last = 0.0
+    for i, (ts, payload) in enumerate(f1.read_capture(p)):
+        data = bytes(payload)
+        if pace == "capture":
+            items.append((ts, i, data))
+            continue
+        pkt = f1.decode(data)
+        t = float(pkt.session_time) if pkt.ok else last
+        if pkt.ok and t == 0.0 and skip_zero_session_time:
+            continue
+        last = t
+        items.append((t, i, data))
+    items.sort(key=lambda x: (x[0], x[1]))
+    if not items:
+        return []
+    t0 = items[0][0]
+    return [(t, d) for t, _, d in items if seconds is None or t - t0 <= seconds]
+
+
+def paced(
+    datagrams: Iterable[tuple[float, bytes]], speed: float = 1.0, stop: threading.Event | None = None
+) -> Iterator[tuple[int, bytes]]:
+    """Yield (due monotonic ns, payload) at the capture's pace (``speed`` × real time; 0 = no waiting)."""
+    start = time.monotonic_ns()
+    t0 = None
+    for ts, payload in datagrams:
+        if stop is not None and stop.is_set():
+            return
+        if t0 is None:
+            t0 = ts
+        due = start + int((ts - t0) / speed * 1e9) if speed > 0 else time.monotonic_ns()
+        if speed > 0:
+            _wait_until(due)
+        yield due, payload
+
+
+def send_capture(
+    datagrams: Iterable[tuple[float, bytes]],
+    host: str,
+    port: int,
+    speed: float = 1.0,
+    stop: threading.Event | None = None,
+) -> tuple[int, list[int]]:
+    """Send datagrams to host:port at the capture's pace; returns (count, send times ns)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
+    sent: list[int] = []
+    try:
+        for _due, payload in paced(datagrams, speed, stop):
+            sock.sendto(payload, (host, port))
+            sent.append(time.monotonic_ns())
+    finally:
+        sock.close()
+    return len(sent), sent
+
+
+class CaptureFeeder:
+    """Feed a capture into a sink ``(receive_time_ns, payload)`` from a thread, in real time or faster."""
+
+    def __init__(self, path: str | Path, sink: Callable[[int, bytes], None], speed: float = 1.0, loop: bool = False):
+        self.datagrams = load_capture(path)
+        if not self.datagrams:
+            from protocol.errors import UsageError
+
+            raise UsageError(f"{path} holds no UDP datagrams")
+        self.sink, self.speed, self.loop = sink, speed, loop
+        self.fed = 0
+        self.done = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="capture-feeder", daemon=True)
+
+    def start(self) -> CaptureFeeder:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                for _due, payload in paced(self.datagrams, self.speed, self._stop):
+                    self.sink(time.monotonic_ns(), payload)
+                    self.fed += 1
+                if not self.loop:
+                    return
+        finally:
+            self.done.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
