@@ -24,7 +24,7 @@ from simulator.world import SimState, Simulator
 class ExpertConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    gamma_s: float = Field(0.22, gt=0, description="lookahead = γ·v (seconds)")
+    gamma_s: float = Field(0.15, gt=0, description="lookahead = γ·v (seconds)")
     min_lookahead_m: float = Field(6.0, gt=0)
     grip_fraction: float = Field(0.85, gt=0, le=1.2, description="share of the lateral grip the profile uses")
     brake_fraction: float = Field(0.85, gt=0, le=1.0, description="share of the braking limit the profile uses")
@@ -33,6 +33,7 @@ class ExpertConfig(BaseModel):
     speed_gain: float = Field(3.0, gt=0, description="speed loop gain (1/s)")
     preview_s: float = Field(0.15, ge=0, description="look this far ahead in the speed profile (actuator lags)")
     steer_gain: float = Field(1.0, gt=0, description="multiplies the pure-pursuit angle")
+    slip_margin: float = Field(1.0, gt=0, description="steering limit: kinematic angle + this × peak slip angle")
 
 
 def speed_profile(
@@ -88,6 +89,9 @@ class ExpertDriver:
         self.line_xy = rl.offset(c.lateral_offset_m) if c.lateral_offset_m else rl.xy.copy()
         self.profile = speed_profile(rl, self.vehicle, c.grip_fraction, c.brake_fraction) * c.speed_scale
         self.ds = rl.ds
+        self.curvature = rl.curvature
+        v = self.vehicle
+        self.peak_slip = math.tan(math.pi / (2 * v.tyre_c)) / v.tyre_b  # α where μ·sin(C·atan(Bα)) peaks
         self._idx: int | None = None
 
     def reset(self) -> None:
@@ -129,6 +133,11 @@ class ExpertDriver:
             delta = 0.0
         else:
             delta = steering_angle(ego[select_lookahead(ego, lookahead)], veh.wheelbase_m) * c.steer_gain
+            # Never steer far past the front tyres' peak slip angle: beyond it grip falls away
+            # (the model's Pacejka curve), so more lock only makes the car run wide.
+            k_line = float(np.max(np.abs(self.curvature[(i + np.arange(0, span)) % len(self.curvature)])))
+            limit = math.atan(veh.wheelbase_m * k_line) + self.peak_slip * c.slip_margin
+            delta = max(-limit, min(limit, delta))
         steer = max(-1.0, min(1.0, delta / veh.max_steer_rad))
         # Speed loop: desired acceleration → throttle or brake.
         ahead = round(v * c.preview_s / self.ds)

@@ -33,7 +33,7 @@ class VehicleConfig(BaseModel):
     cg_to_rear_m: float = Field(1.7, gt=0, description="b: centre of gravity to rear axle")
     width_m: float = Field(2.0, gt=0)
     length_m: float = Field(5.6, gt=0)
-    mu: float = Field(1.8, gt=0, description="tyre friction coefficient")
+    mu: float = Field(1.9, gt=0, description="tyre friction coefficient")
     tyre_b: float = Field(18.0, gt=0, description="Pacejka stiffness factor B (1/rad)")
     tyre_c: float = Field(1.4, gt=1.0, le=2.0, description="Pacejka shape factor C")
     air_density: float = Field(1.2, gt=0)
