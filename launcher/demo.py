@@ -60,6 +60,8 @@ def register(subparsers) -> None:
     )
     p.add_argument("--metrics-json", type=Path, default=None, help="write the simulator's closed-loop metrics here")
     p.add_argument("--car", default="0", help="car id (default 0)")
+    p.add_argument("--screen-size", default="200x66", metavar="WxH",
+                   help="simulator screen; the default is the model's input size, as in training collection")
     p.add_argument("--accel", default=None, help="server inference path (default: the server's auto choice)")
     p.add_argument("--server-threads", type=int, default=None, help="server torch threads")
     p.add_argument("--http-port", type=int, default=0, help="server HTTP port (default: any free port)")

@@ -4,13 +4,44 @@ from __future__ import annotations
 
 import signal
 import time
+import uuid
 
 import pytest
 
 from inference_server.models.base import save_checkpoint
 from launcher.demo import stop_roles
+from protocol import keys
+from protocol.frame_codec import encode_frame
+from protocol.messages import FrameMeta
+from protocol.shm import VirtualJoystick
 from tests.inference_server.serving_helpers import small_model, wait_for
 from tests.launcher.loop_helpers import CommandLog, Feeder, open_router, start_role, wait_alive
+
+
+def _spray_garbage(session) -> None:
+    """Malformed frames of every kind on two cars' frame keys, from a real Zenoh publisher."""
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    good = encode_frame(
+        FrameMeta(frame_id=1, capture_time_ns=1, width=200, height=66), np.zeros((66, 200, 3), np.uint8)
+    )
+    junk = [
+        b"",
+        b"DRF1",
+        rng.bytes(40),
+        rng.bytes(5000),
+        good[:-1],
+        good + b"x",
+        b"XXXX" + good[4:],
+        good[:4] + bytes([9]) + good[5:],
+        encode_frame(FrameMeta(frame_id=2, capture_time_ns=2, width=10, height=10), np.zeros((10, 10, 3), np.uint8)),
+    ]
+    for car in ("junk", "fault"):
+        pub = session.declare_publisher(keys.frame(car))
+        for payload in junk * 5:
+            pub.put(payload)
+        pub.undeclare()
 
 
 @pytest.fixture
@@ -25,23 +56,26 @@ def test_killed_server_means_safe_commands_within_100ms_and_driving_resumes_with
 ):
     router, ep = open_router()
     car = "fault"
-    server_argv = [
-        "server",
-        "--checkpoint",
-        str(small_checkpoint),
-        "--accel",
-        "eager",
-        "--no-http",
-        "--name",
-        "s1",
-        "--warmup-iters",
-        "1",
-        "--threads",
-        "1",
-        "--connect",
-        ep,
-    ]
-    server = start_role("server", server_argv, tmp_path)
+
+    def server_argv(name: str) -> list[str]:
+        return [
+            "server",
+            "--checkpoint",
+            str(small_checkpoint),
+            "--accel",
+            "eager",
+            "--no-http",
+            "--name",
+            name,
+            "--warmup-iters",
+            "1",
+            "--threads",
+            "1",
+            "--connect",
+            ep,
+        ]
+
+    server = start_role("server", server_argv("s1"), tmp_path)
     controller = start_role(
         "controller", ["controller", "--car", car, "--connect", ep, "--status-interval", "0"], tmp_path
     )
@@ -53,6 +87,10 @@ def test_killed_server_means_safe_commands_within_100ms_and_driving_resumes_with
         wait_alive(router, "controller", car, controller)
         t_ready = time.monotonic_ns()
         assert wait_for(lambda: sum(not c.safe for _, c in commands.since(t_ready)) >= 30, 30), controller.tail()
+        _spray_garbage(router)
+        t_garbage = time.monotonic_ns()
+        assert wait_for(lambda: sum(not c.safe for _, c in commands.since(t_garbage)) >= 30, 10), server.tail()
+        assert server.alive()
         t_kill = time.monotonic_ns()
         server.signal(signal.SIGKILL)
         assert wait_for(lambda: any(c.safe for _, c in commands.since(t_kill)), 5)
@@ -72,4 +110,88 @@ def test_killed_server_means_safe_commands_within_100ms_and_driving_resumes_with
         feeder.stop()
         commands.close()
         stop_roles(roles)
+        router.close()
+
+
+def test_killed_controller_means_the_agents_deadman_releases_the_joystick_within_200ms(tmp_path, small_checkpoint):
+    router, ep = open_router()
+    car, inst = "deadman", uuid.uuid4().hex[:12]
+    joy = VirtualJoystick(inst, create=True)  # the simulator's joystick block (the agent attaches to it)
+    server = start_role(
+        "server",
+        [
+            "server",
+            "--checkpoint",
+            str(small_checkpoint),
+            "--accel",
+            "eager",
+            "--no-http",
+            "--name",
+            "sd",
+            "--warmup-iters",
+            "1",
+            "--threads",
+            "1",
+            "--connect",
+            ep,
+        ],
+        tmp_path,
+    )
+    controller = start_role(
+        "controller", ["controller", "--car", car, "--connect", ep, "--status-interval", "0"], tmp_path
+    )
+    agent = start_role(
+        "agent",
+        [
+            "agent",
+            "--car",
+            car,
+            "--frame-source",
+            "none",
+            "--no-udp",
+            "--joystick",
+            f"sim:{inst}",
+            "--status-interval",
+            "0",
+            "--connect",
+            ep,
+        ],
+        tmp_path,
+    )
+    roles = [controller, agent, server]
+    commands = CommandLog(router, car)
+    feeder = Feeder(router, car).start()  # frames + telemetry of the car, as an agent with a screen would send
+    try:
+        wait_alive(router, "server", "sd", server)
+        wait_alive(router, "agent", car, agent)
+        wait_alive(router, "controller", car, controller)
+        # driving: the joystick follows non-safe commands (throttle or steer, no safe brake)
+        assert wait_for(lambda: sum(not c.safe for _, c in commands.items) >= 20, 30), controller.tail()
+        assert wait_for(lambda: joy.read().brake != 0.5 or joy.read().throttle > 0, 5)
+        before = joy.read()
+        t_kill = time.monotonic_ns()
+        controller.signal(signal.SIGKILL)
+        released = None
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            st = joy.read()
+            if st.write_time_ns > t_kill and st.brake == 0.5 and st.throttle == 0.0 and st.steer == 0.0:
+                released = st
+                break
+            time.sleep(0.001)
+        assert released is not None, agent.tail()
+        last_cmd = max(t for t, _ in commands.items)
+        since_kill = (released.write_time_ns - t_kill) / 1e6
+        since_last = (released.write_time_ns - last_cmd) / 1e6
+        print(
+            f"deadman released {since_kill:.1f} ms after the kill, {since_last:.1f} ms after the last command "
+            f"(joystick before: {before})"
+        )
+        # the deadman fires 200 ms after the last command; a few ms of scheduling on a busy 2-core box
+        assert since_kill <= 200.0 + 25.0
+    finally:
+        feeder.stop()
+        commands.close()
+        stop_roles(roles)
+        joy.close()
         router.close()
