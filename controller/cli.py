@@ -26,10 +26,14 @@ def register(subparsers) -> None:
     )
     p.add_argument("--config", type=Path, help="TOML or JSON file with controller settings")
     p.add_argument("--car", help="car id (default 0)")
-    p.add_argument("--gamma", type=float, help="lookahead = gamma · speed, seconds (default 0.5)")
+    p.add_argument("--gamma", type=float, help="lookahead = gamma · speed, seconds (default 0.3)")
     p.add_argument("--wheelbase", type=float, dest="wheelbase_m", help="metres (default 3.6)")
     p.add_argument("--min-lookahead", type=float, dest="min_lookahead_m", help="metres (default 6)")
     p.add_argument("--max-lookahead", type=float, dest="max_lookahead_m", help="metres (default 80)")
+    p.add_argument(
+        "--rear-axle-offset", type=float, dest="rear_axle_offset_m", help="rear axle behind the car's origin (1.7 m)"
+    )
+    p.add_argument("--no-traction-cap", dest="traction_cap", action="store_false", default=None)
     p.add_argument("--max-steer", type=float, dest="max_steer_rad", help="wheel angle (rad) of steer ±1 (0.35)")
     p.add_argument("--samples", type=int, help="uniform samples of the predicted curve (default 60)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], help="bangbang (the paper's, default) or pi")
@@ -61,6 +65,8 @@ _FLAGS = (
     "min_lookahead_m",
     "max_lookahead_m",
     "max_steer_rad",
+    "rear_axle_offset_m",
+    "traction_cap",
     "samples",
     "speed_law",
     "speed_scale",

@@ -29,9 +29,12 @@ class ControllerSettings(BaseSettings):
     car: str = Field(default="0", description="car id: subscribes deepracing/v1/<car>/{prediction,telemetry}")
     # --- pure pursuit
     wheelbase_m: float = Field(default=3.6, gt=0, description="distance between the axles (L in the paper)")
-    gamma: float = Field(default=0.5, gt=0, description="lookahead = gamma · speed (s)")
+    gamma: float = Field(default=0.3, gt=0, description="lookahead = gamma · speed (s)")
     min_lookahead_m: float = Field(default=6.0, gt=0, description="lookahead floor, so a slow car does not weave")
     max_lookahead_m: float = Field(default=80.0, gt=0)
+    rear_axle_offset_m: float = Field(
+        default=1.7, ge=0, description="rear axle behind the prediction's origin (the car's reference point)"
+    )
     max_steer_rad: float = Field(default=0.35, gt=0, description="front-wheel angle that maps to steer ±1")
     samples: int = Field(default=60, ge=2, le=2000, description="uniform samples taken from the predicted curve")
     compensate_latency: bool = Field(
@@ -42,6 +45,9 @@ class ControllerSettings(BaseSettings):
         default="bangbang", description="bangbang: the paper's full throttle / full brake; pi: PI + feed-forward"
     )
     speed_scale: float = Field(default=1.0, gt=0, description="multiplies the curve's reference speed")
+    traction_cap: bool = Field(default=True, description="cap throttle by the grip cornering leaves")
+    lateral_grip_mps2: float = Field(default=14.2, gt=0, description="lateral acceleration limit at rest")
+    lateral_grip_per_v2: float = Field(default=0.0049, ge=0, description="limit growth with downforce, per (m/s)²")
     max_throttle: float = Field(default=1.0, ge=0, le=1)
     max_brake: float = Field(default=1.0, ge=0, le=1)
     pi_kp: float = Field(default=0.5, ge=0, description="throttle per m/s of speed error")

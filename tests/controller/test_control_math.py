@@ -16,7 +16,7 @@ from controller.speed_law import BangBang, PiSpeed
 from protocol import bezier
 from protocol.messages import Telemetry, Vec3
 
-P = PursuitParams()
+P = PursuitParams(rear_axle_offset_m=0.0)  # pure geometry: the arc starts at the curve's origin
 speeds = st.floats(0.0, 90.0)
 horizons = st.floats(0.5, 3.0)
 
@@ -58,6 +58,33 @@ def test_pure_pursuit_steering_matches_the_arc_geometry():
     tr = track(arc(R, 80.0), 2.0, 40.0, P)
     assert tr.steering_angle_rad == pytest.approx(math.atan(P.wheelbase_m / R), rel=2e-3)
     assert tr.steer == pytest.approx(tr.steering_angle_rad / P.max_steer_rad)
+
+
+@given(st.floats(0.0, 3.0), st.floats(20.0, 200.0), speeds)
+def test_lookahead_is_measured_from_the_rear_axle(offset, length, speed):
+    shifted = PursuitParams(rear_axle_offset_m=offset)
+    a = track(straight(length), 2.0, speed, P)
+    b = track(straight(length), 2.0, speed, shifted)
+    pts, _ = sample_prediction(straight(length), 2.0, P.samples)
+    assert b.lookahead_point[0] == pytest.approx(pts[b.lookahead_index, 0] + offset)
+    assert b.lookahead_index <= a.lookahead_index
+    # on a curve the offset lowers the pursuit curvature a little: same side, smaller or equal angle
+    left = track(arc(200.0, 120.0), 2.0, speed, P)
+    left_b = track(arc(200.0, 120.0), 2.0, speed, shifted)
+    assert left_b.steer > 0 and left.steer > 0
+
+
+def test_traction_cap_leaves_throttle_only_inside_the_friction_circle():
+    from controller.pure_pursuit_control import traction_limit
+
+    p = PursuitParams()
+    assert traction_limit(1.0, 40.0, 0.0, p) == 1.0
+    a_max = p.lateral_grip_mps2 + p.lateral_grip_per_v2 * 40.0**2
+    half = traction_limit(1.0, 40.0, 0.5 * a_max / 40.0, p)
+    assert half == pytest.approx(math.sqrt(0.75))
+    assert traction_limit(1.0, 40.0, -2 * a_max / 40.0, p) == 0.0
+    assert traction_limit(0.2, 40.0, 0.5 * a_max / 40.0, p) == 0.2
+    assert traction_limit(1.0, 40.0, 5.0, PursuitParams(traction_cap=False)) == 1.0
 
 
 @given(st.floats(0.0, 300.0))

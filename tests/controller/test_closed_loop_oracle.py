@@ -1,0 +1,87 @@
+"""The controller's math drives the simulator's car round the built-in circuit from perfect predictions.
+
+An "oracle" stands in for the model: each frame it predicts what a good model would — the next
+``horizon`` seconds of the racing line at the simulator's speed profile, in the ego frame at the
+frame's time, fitted with a degree-7 Bézier curve (protocol.bezier.fit) — so any failure here is
+the controller's (steering sign, rear-axle geometry, speed law, traction cap, latency compensation).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.pure_pursuit_control import PursuitParams, control
+from controller.speed_law import BangBang, PiSpeed
+from protocol import bezier
+
+simulator_world = pytest.importorskip("simulator.world")
+from simulator.expert import speed_profile  # noqa: E402
+from simulator.metrics import ClosedLoopMetrics  # noqa: E402
+
+HORIZON_S = 1.4
+FPS = 60
+
+
+class Oracle:
+    def __init__(self, sim):
+        rl = sim.track.raceline
+        self.line, self.ds, self.rl = rl.xy, rl.ds, rl
+        self.profile = speed_profile(rl, sim.config.vehicle)
+
+    def predict(self, st) -> np.ndarray:
+        i = int(self.rl.project(st.xz[None])[2][0])
+        idx = (i + np.arange(int(90 * HORIZON_S / self.ds) + 10)) % len(self.line)
+        v = np.maximum(self.profile[idx], 5.0)
+        t = np.concatenate([[0.0], np.cumsum(self.ds / v[:-1])])
+        tt = np.linspace(0.0, HORIZON_S, 60)
+        pts = np.stack([np.interp(tt, t, self.line[idx, 0]), np.interp(tt, t, self.line[idx, 1])], -1) - st.xz
+        f = np.array([math.cos(st.yaw), math.sin(st.yaw)])
+        left = np.array([f[1], -f[0]])  # the simulator's world: left = −right = (sin yaw, −cos yaw)
+        return bezier.fit(np.stack([pts @ f, pts @ left], -1), 7)
+
+
+def drive_one_lap(law, latency_frames: int = 0, compensate: bool = True, max_s: float = 100.0) -> dict:
+    sim = simulator_world.Simulator(simulator_world.SimConfig(track="builtin"), seed=0)
+    st = sim.reset()
+    oracle = Oracle(sim)
+    metrics = ClosedLoopMetrics(sim.track)
+    params = PursuitParams()
+    queue: list[np.ndarray] = []
+    for _ in range(int(max_s * FPS)):
+        queue.append(oracle.predict(st))
+        cp = queue.pop(0) if len(queue) > latency_frames else queue[0]
+        latency = latency_frames / FPS if compensate else 0.0
+        c = control(cp, HORIZON_S, st.speed, params, law, st.yaw_rate, latency, 1 / FPS)
+        assert -1 <= c.steer <= 1 and not (c.throttle > 0 and c.brake > 0)
+        st = sim.step(c.steer, c.throttle, c.brake)
+        metrics.update(st.time, st.xz, st.forward[[0, 2]])
+        if sim.lap_times:
+            break
+    out = metrics.summary()
+    out["lap_times"] = list(sim.lap_times)
+    return out
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("law", [BangBang(), PiSpeed()], ids=["bangbang", "pi"])
+def test_oracle_predictions_drive_a_clean_lap(law):
+    res = drive_one_lap(law)
+    print(
+        f"{type(law).__name__}: {res['lap_times']}, BF {res['boundary_failures']}, "
+        f"mean/max raceline distance {res['mean_raceline_distance_m']:.3f}/{res['max_raceline_distance_m']:.3f} m"
+    )
+    assert len(res["lap_times"]) == 1 and res["lap_times"][0] < 75.0  # the expert: ≈ 65 s
+    assert res["boundary_failures"] == 0
+    assert res["mean_raceline_distance_m"] < 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_dead_reckoning_rescues_a_200ms_late_prediction():
+    late = drive_one_lap(PiSpeed(), latency_frames=12, compensate=True)
+    assert len(late["lap_times"]) == 1 and late["boundary_failures"] == 0
+    blind = drive_one_lap(PiSpeed(), latency_frames=12, compensate=False, max_s=80.0)
+    assert blind["boundary_failures"] > late["boundary_failures"]
