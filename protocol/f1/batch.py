@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -96,14 +97,19 @@ class CaptureArrays:
         return iter(rows)
 
 
-def _split_input(source: Any, stats: CaptureStats) -> tuple[list[bytes], np.ndarray]:
+_BYTES_LIKE = (bytes, bytearray, memoryview)
+_HEAD = itemgetter(slice(0, 8))  # the first 8 bytes: format, versions and packet id of any header
+
+
+def _split_input(source: Any, stats: CaptureStats) -> tuple[list[Any], np.ndarray]:
     if isinstance(source, (str, Path)):
-        items = list(read_capture(source, stats))
-        return [p for _, p in items], np.fromiter((t for t, _ in items), np.float64, len(items))
-    items = list(source)
-    if items and isinstance(items[0], tuple):
-        return [bytes(p) for _, p in items], np.array([float(t) for t, _ in items], np.float64)
-    return [p if type(p) is bytes else bytes(p) for p in items], np.full(len(items), np.nan)
+        source = list(read_capture(source, stats))
+    items = source if isinstance(source, (list, tuple)) else list(source)
+    if not items:
+        return [], np.zeros(0)
+    if isinstance(items[0], tuple):
+        return list(map(itemgetter(1), items)), np.fromiter(map(itemgetter(0), items), np.float64, len(items))
+    return list(items), np.full(len(items), np.nan)
 
 
 def decode_capture(source: str | Path | Iterable[bytes] | Iterable[tuple[float, bytes]]) -> CaptureArrays:
@@ -113,39 +119,44 @@ def decode_capture(source: str | Path | Iterable[bytes] | Iterable[tuple[float, 
     out = CaptureArrays(total=len(payloads), capture_stats=stats if isinstance(source, (str, Path)) else None)
     if not payloads:
         return out
-    sizes = np.fromiter(map(len, payloads), np.int64, len(payloads))
-    buf = np.frombuffer(b"".join(payloads), np.uint8)
-    starts = np.zeros(len(payloads), np.int64)
-    np.cumsum(sizes[:-1], out=starts[1:])
-    safe = sizes >= 7
-    s = starts[safe]
-    fmt = np.full(len(payloads), -1, np.int64)
-    fmt[safe] = buf[s].astype(np.int64) | (buf[s + 1].astype(np.int64) << 8)
-    pid = np.full(len(payloads), -1, np.int64)
-    valid = np.zeros(len(payloads), bool)
+    n = len(payloads)
+    originals = payloads
+    try:
+        sizes = np.fromiter(map(len, payloads), np.int64, n)
+        heads = b"".join(map(_HEAD, payloads)) if sizes.min() >= 8 else None
+    except TypeError:  # something in the input is not bytes-like: it is rejected, the rest decoded
+        payloads = [d if isinstance(d, _BYTES_LIKE) else b"" for d in payloads]
+        sizes = np.fromiter(map(len, payloads), np.int64, n)
+        heads = None
+    if heads is None:  # a few short datagrams: pad each head to 8 bytes
+        heads = b"".join([bytes(d[:8]).ljust(8, b"\0") for d in payloads])
+    head = np.frombuffer(heads, np.uint8).reshape(n, 8)
+    fmt = head[:, 0].astype(np.int64) | (head[:, 1].astype(np.int64) << 8)
+    valid = np.zeros(n, bool)
     groups: dict[Key, np.ndarray] = {}
-    for f in np.unique(fmt[safe]).tolist():
+    for f in np.unique(fmt).tolist():
         table = _TABLES.get(f)
         if table is None:
             continue
-        rows = np.flatnonzero((fmt == f) & (sizes >= table.header_size))
-        pid[rows] = buf[starts[rows] + table.pid_offset]
-        for p in np.unique(pid[rows]).tolist():
+        rows = np.flatnonzero(fmt == f)
+        pid = head[rows, table.pid_offset].astype(np.int64)
+        for p in np.unique(pid).tolist():
             lay = table.layouts.get(p)
             if lay is None:
                 continue
-            sel = rows[(pid[rows] == p) & (sizes[rows] == lay.size)]
+            sel = rows[(pid == p) & (sizes[rows] == lay.size)]
             if len(sel):
                 valid[sel] = True
                 groups[(f, p)] = sel
     for key, sel in groups.items():
         lay = layout(*key)
-        joined = b"".join([payloads[i] for i in sel.tolist()])
+        rows = itemgetter(*sel.tolist())(payloads) if len(sel) > 1 else (payloads[int(sel[0])],)
+        joined = b"".join(rows)
         out.packets[key] = np.frombuffer(joined, lay.dtype)
         out.times[key] = times[sel]
         out.index[key] = sel
     for i in np.flatnonzero(~valid).tolist():
-        rej = decode(payloads[i])
+        rej = decode(originals[i])
         if isinstance(rej, Rejection):
             out.rejections.append((i, rej))
             out.rejection_counts.add(rej)

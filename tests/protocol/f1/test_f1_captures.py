@@ -121,3 +121,33 @@ def test_2026_is_the_2025_layout_with_its_own_format() -> None:
     assert rec["header"]["game_year"] == 26
     pkt = f1.decode(f1.encode(rec))
     assert pkt.packet_format == 2026 and pkt.name == "car_telemetry"
+
+
+def test_batch_rejects_garbage_items_with_reasons() -> None:
+    good = [d for _, d in capture_items("f1-2019-catalunya-fixtures.pcap")]
+    mixed = [
+        b"",
+        b"ab",
+        None,
+        good[0],
+        bytearray(good[6]),
+        memoryview(good[2]),
+        b"\xe3\x07" + bytes(30),
+        42,
+        good[0][:-1],
+    ]
+    arrays = f1.decode_capture(mixed)
+    assert arrays.total == len(mixed) and arrays.decoded == 3
+    kinds = {i: r.kind for i, r in arrays.rejections}
+    assert kinds == {
+        0: f1.RejectionKind.TOO_SHORT,
+        1: f1.RejectionKind.UNKNOWN_FORMAT,
+        2: f1.RejectionKind.NOT_BYTES,
+        6: f1.RejectionKind.WRONG_SIZE,
+        7: f1.RejectionKind.NOT_BYTES,
+        8: f1.RejectionKind.WRONG_SIZE,
+    }
+    assert arrays.rejection_counts.total == 6
+    assert sorted(int(i) for k in arrays.index for i in arrays.index[k]) == [3, 4, 5]
+    assert bytes(arrays[(2019, 6)][0].tobytes()) == good[6]
+    assert f1.decode_capture([]).total == 0
