@@ -122,7 +122,7 @@ def traction_limit(throttle: float, speed: float, yaw_rate: float, p: PursuitPar
 
     ``a_lat = v·ω`` (measured), ``a_max = lateral_grip_mps2 + lateral_grip_per_v2 · v²`` (grip grows with
     downforce). Without it, full throttle out of a corner spins the car: in the simulator the
-    oracle-fed controller left the track 4-9 times a lap without the cap and not once with it.
+    oracle-fed controller spun and left the track 29 times in 100 s without the cap, never with it.
     """
     if not p.traction_cap:
         return throttle

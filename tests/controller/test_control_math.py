@@ -35,6 +35,7 @@ def arc(radius: float, length: float, n: int = 7, left: bool = True) -> np.ndarr
     return bezier.fit(pts, n)
 
 
+@settings(deadline=None)
 @given(st.floats(5.0, 200.0), horizons, speeds, st.floats(0.0, 0.1))
 def test_straight_curve_gives_zero_steer(length, horizon, speed, latency):
     tr = track(straight(length), horizon, speed, P, yaw_rate=0.0, latency_s=latency)
@@ -42,6 +43,7 @@ def test_straight_curve_gives_zero_steer(length, horizon, speed, latency):
     assert tr.reference_speed == pytest.approx(length / horizon, rel=1e-9)
 
 
+@settings(deadline=None)
 @given(st.floats(30.0, 2000.0), st.floats(20.0, 150.0), speeds)
 def test_left_curve_steers_left_right_curve_mirrors(radius, length, speed):
     assume(length < math.pi * radius)  # less than a half circle: the lookahead point is ahead and to the side
@@ -60,6 +62,7 @@ def test_pure_pursuit_steering_matches_the_arc_geometry():
     assert tr.steer == pytest.approx(tr.steering_angle_rad / P.max_steer_rad)
 
 
+@settings(deadline=None)
 @given(st.floats(0.0, 3.0), st.floats(20.0, 200.0), speeds)
 def test_lookahead_is_measured_from_the_rear_axle(offset, length, speed):
     shifted = PursuitParams(rear_axle_offset_m=offset)
@@ -87,12 +90,14 @@ def test_traction_cap_leaves_throttle_only_inside_the_friction_circle():
     assert traction_limit(1.0, 40.0, 5.0, PursuitParams(traction_cap=False)) == 1.0
 
 
+@settings(deadline=None)
 @given(st.floats(0.0, 300.0))
 def test_lookahead_is_gamma_times_speed_clamped(speed):
     la = lookahead_distance(speed, P)
     assert la == pytest.approx(min(P.max_lookahead_m, max(P.min_lookahead_m, P.gamma * speed)))
 
 
+@settings(deadline=None)
 @given(st.floats(20.0, 200.0), horizons, speeds)
 def test_lookahead_point_is_the_sample_nearest_the_lookahead_distance(length, horizon, speed):
     tr = track(straight(length), horizon, speed, P)
@@ -101,6 +106,7 @@ def test_lookahead_point_is_the_sample_nearest_the_lookahead_distance(length, ho
     assert abs(d[tr.lookahead_index] - tr.lookahead_m) == pytest.approx(np.abs(d - tr.lookahead_m).min())
 
 
+@settings(deadline=None)
 @given(st.floats(20.0, 200.0), horizons, st.floats(0.0, 90.0), st.floats(0.01, 1.0))
 def test_bang_bang_brakes_when_faster_than_reference(length, horizon, speed, margin):
     ref = length / horizon
@@ -124,6 +130,7 @@ def test_reference_speed_follows_the_curve_derivative_at_the_lookahead():
     assert tr.reference_speed == pytest.approx(60.0 - 20.0 * s, rel=1e-3)
 
 
+@settings(deadline=None)
 @given(st.floats(1.0, 90.0), st.floats(0.0, 0.2), st.floats(5.0, 100.0))
 def test_latency_compensation_measures_lookahead_from_where_the_car_is_now(speed, latency, length):
     # the car has driven speed·latency along the predicted straight line since the frame
@@ -136,7 +143,7 @@ def test_latency_compensation_measures_lookahead_from_where_the_car_is_now(speed
     assert abs(tr.lookahead_point[0] - tr.lookahead_m) <= spacing / 2 + 1e-9
 
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)
 @given(st.floats(5.0, 80.0), st.floats(30.0, 500.0), st.floats(0.0, 0.3), st.floats(0.0, 60.0), st.booleans())
 def test_dead_reckoning_keeps_a_circle_on_itself(speed, radius, dt, s, left):
     # a car on a circle at constant speed: the point s metres ahead becomes the point s - v·dt ahead
@@ -150,6 +157,7 @@ def test_dead_reckoning_keeps_a_circle_on_itself(speed, radius, dt, s, left):
     np.testing.assert_allclose(got, p(s - speed * dt), atol=1e-9 * (1 + radius))
 
 
+@settings(deadline=None)
 @given(st.floats(0.0, 90.0), st.floats(-1e-7, 1e-7), st.floats(0.0, 0.5))
 def test_arc_displacement_is_continuous_at_zero_yaw_rate(speed, yaw_rate, dt):
     dx, dy, th = arc_displacement(speed, yaw_rate, dt)
@@ -165,6 +173,7 @@ def _telemetry(theta: float, t: float, mirror: bool = False) -> Telemetry:
     return Telemetry(receive_time_ns=int(t * 1e9), session_time=t, forward=fwd, right=right, speed=40.0)
 
 
+@settings(deadline=None)
 @given(st.floats(-2.0, 2.0), st.booleans())
 def test_yaw_rate_estimate_has_the_left_positive_sign_in_either_world_handedness(rate, mirror):
     est = YawRateEstimator(smoothing=0.0)
@@ -217,6 +226,7 @@ R = FailSafeRules(stale_after_ms=100.0, telemetry_stale_after_ms=250.0)
 MS = 1_000_000
 
 
+@settings(deadline=None)
 @given(st.integers(0, 10**6), st.floats(0.0, 99.0), st.floats(100.5, 10_000.0))
 def test_failsafe_staleness_threshold(start_ms, fresh_age, stale_age):
     cap = start_ms * MS

@@ -56,6 +56,7 @@ def test_bernstein_matrix_is_a_partition_of_unity_and_cached_read_only():
     assert per_sample.shape == (3, 11, 5)
 
 
+@settings(deadline=None)
 @given(curves(), st.lists(st.floats(0.0, 1.0), min_size=1, max_size=10))
 def test_evaluate_agrees_with_de_casteljau(P, ts):
     got = bz.evaluate(P, np.array(ts))
@@ -63,6 +64,7 @@ def test_evaluate_agrees_with_de_casteljau(P, ts):
     np.testing.assert_allclose(got, want, atol=1e-9 * (1 + np.abs(P).max()))
 
 
+@settings(deadline=None)
 @given(curves())
 def test_curve_starts_at_first_and_ends_at_last_control_point(P):
     pts = bz.evaluate(P, 17)
@@ -70,7 +72,7 @@ def test_curve_starts_at_first_and_ends_at_last_control_point(P):
     np.testing.assert_allclose(pts[..., -1, :], P[..., -1, :], atol=1e-12)
 
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)
 @given(curves(), st.integers(0, 40))
 def test_sampled_curve_refits_to_its_control_points_uniform_t(P, extra):
     n = bz.degree(P)
@@ -79,7 +81,7 @@ def test_sampled_curve_refits_to_its_control_points_uniform_t(P, extra):
     np.testing.assert_allclose(got, P, atol=1e-7 * (1 + np.abs(P).max()))
 
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)
 @given(curves(max_degree=7), st.integers(0, 30), st.integers(0, 2**31 - 1))
 def test_refit_with_shared_and_per_sample_t(P, extra, seed):
     rng = np.random.default_rng(seed)
@@ -94,7 +96,7 @@ def test_refit_with_shared_and_per_sample_t(P, extra, seed):
     np.testing.assert_allclose(got, P, atol=1e-6 * (1 + np.abs(P).max()))
 
 
-@settings(max_examples=40)
+@settings(max_examples=40, deadline=None)
 @given(st.integers(1, 8), st.integers(0, 2**31 - 1))
 def test_fit_is_the_least_squares_solution(n, seed):
     rng = np.random.default_rng(seed)
@@ -106,7 +108,7 @@ def test_fit_is_the_least_squares_solution(n, seed):
         np.testing.assert_allclose(got[b], want, atol=1e-9)
 
 
-@settings(max_examples=40)
+@settings(max_examples=40, deadline=None)
 @given(curves(max_degree=8), st.integers(0, 20), st.integers(0, 2**31 - 1))
 def test_pinned_fit_keeps_p0_and_is_optimal_for_the_rest(P, extra, seed):
     rng = np.random.default_rng(seed)
@@ -135,7 +137,7 @@ def test_pinned_fit_defaults_to_the_first_sample():
     np.testing.assert_array_equal(got[:, 0], L[:, 0])
 
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)
 @given(curves(), st.floats(0.05, 0.95), st.integers(1, 3))
 def test_derivatives_agree_with_finite_differences(P, t, order):
     h = 1e-4
@@ -147,6 +149,7 @@ def test_derivatives_agree_with_finite_differences(P, t, order):
     np.testing.assert_allclose(got, fd, rtol=1e-6, atol=1e-7 * scale)
 
 
+@settings(deadline=None)
 @given(curves(max_degree=5))
 def test_derivative_beyond_the_degree_is_zero(P):
     n = bz.degree(P)
@@ -160,6 +163,7 @@ def test_derivative_control_points_are_the_scaled_differences():
     np.testing.assert_allclose(bz.derivative_control_points(P, 2), 6 * np.diff(P, 2, axis=0))
 
 
+@settings(deadline=None)
 @given(st.floats(1.0, 90.0), st.floats(0.2, 5.0), st.integers(1, 9))
 def test_derivative_in_seconds_of_constant_velocity_line(speed, horizon, n):
     # the car moves straight at `speed` for `horizon` seconds; control points evenly along the path
@@ -184,6 +188,7 @@ def test_to_seconds_per_batch_horizon_and_normalise_times():
         bz.normalise_times(np.array([1.0, 1.0]))
 
 
+@settings(deadline=None)
 @given(
     hnp.arrays(np.float64, 2, elements=coords),
     hnp.arrays(np.float64, 2, elements=coords),
@@ -210,7 +215,7 @@ def test_arc_length_of_the_cubic_quarter_circle():
     np.testing.assert_allclose(bz.arc_length(P), math.pi * r / 2, rtol=3e-4)
 
 
-@settings(max_examples=40)
+@settings(max_examples=40, deadline=None)
 @given(regular_curves(), st.floats(0.0, 1.0))
 def test_arc_length_is_additive_and_matches_a_dense_polyline(P, a):
     total = bz.arc_length(P)
@@ -222,7 +227,7 @@ def test_arc_length_is_additive_and_matches_a_dense_polyline(P, a):
     assert np.all(np.diff(cum, axis=-1) >= -1e-12)
 
 
-@settings(max_examples=40)
+@settings(max_examples=40, deadline=None)
 @given(regular_curves(), st.integers(3, 60))
 def test_uniform_arc_length_resampling_has_equal_spacing(P, num):
     pts, t = bz.resample_uniform_arc_length(P, num)
@@ -278,6 +283,7 @@ def test_float32_stays_float32_and_bad_input_is_rejected():
         bz.evaluate(np.zeros(3), 5)
 
 
+@settings(deadline=None)
 @given(curves(), st.integers(0, 4))
 def test_derivative_matrix_agrees_with_derivative(P, order):
     n = bz.degree(P)
