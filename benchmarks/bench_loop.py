@@ -145,6 +145,7 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
         with stats.lock:
             stats.loop_ms.clear()
             stats.model_ms.clear()
+            stats.stages.clear()
         probe.applied_ms.clear()
         n_pred0 = len(stats.predictions)
         t0 = time.monotonic()
@@ -154,9 +155,13 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
             sent = np.array(stats.loop_ms)
             model = np.array(stats.model_ms)
             n_pred = len(stats.predictions) - n_pred0
+            stages = list(stats.stages)
         applied = np.array(probe.applied_ms)
         server_line = next((ln for ln in roles["server"].tail(40).splitlines() if "paths tried" in ln), "")
+        names = ("transport_ms", "queue_ms", "preprocess_ms", "model_ms", "controller_ms")
+        breakdown = {n: pct(np.array([getattr(t, n) for t in stages if getattr(t, n) is not None]), 50) for n in names}
         return {
+            "breakdown": breakdown,
             "applied": applied,
             "sent": sent,
             "model": model,

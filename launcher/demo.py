@@ -60,8 +60,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("--metrics-json", type=Path, default=None, help="write the simulator's closed-loop metrics here")
     p.add_argument("--car", default="0", help="car id (default 0)")
-    p.add_argument("--screen-size", default="200x66", metavar="WxH",
-                   help="simulator screen; the default is the model's input size, as in training collection")
+    p.add_argument(
+        "--screen-size",
+        default="200x66",
+        metavar="WxH",
+        help="simulator screen; the default is the model's input size, as in training collection",
+    )
     p.add_argument("--accel", default=None, help="server inference path (default: the server's auto choice)")
     p.add_argument("--server-threads", type=int, default=None, help="server torch threads")
     p.add_argument("--http-port", type=int, default=0, help="server HTTP port (default: any free port)")
@@ -180,6 +184,7 @@ class LiveStats:
     commands: deque = field(default_factory=lambda: deque(maxlen=20000))  # (t_s, safe)
     loop_ms: deque = field(default_factory=lambda: deque(maxlen=20000))  # capture → command sent, per frame
     model_ms: deque = field(default_factory=lambda: deque(maxlen=20000))
+    stages: deque = field(default_factory=lambda: deque(maxlen=20000))  # Timing of each frame's first command
     predictions: deque = field(default_factory=lambda: deque(maxlen=20000))  # t_s
     seen_frames: set = field(default_factory=set)
     n_commands: int = 0
@@ -224,6 +229,7 @@ class LiveStats:
                     self.loop_ms.append(c.timing.total_ms)
                 if c.timing.model_ms is not None:
                     self.model_ms.append(c.timing.model_ms)
+                self.stages.append(c.timing)
 
     def on_prediction(self, _p) -> None:
         with self.lock:
