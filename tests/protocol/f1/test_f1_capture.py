@@ -6,7 +6,7 @@ import struct
 from pathlib import Path
 
 import pytest
-from conftest import capture_items, capture_path
+from f1_helpers import capture_items, capture_path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

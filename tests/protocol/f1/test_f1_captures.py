@@ -7,7 +7,7 @@ import re
 from collections import Counter
 
 import numpy as np
-from conftest import capture_items, capture_path
+from f1_helpers import capture_items, capture_path
 
 from protocol import f1
 

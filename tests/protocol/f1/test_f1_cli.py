@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import capture_items, capture_path
+from f1_helpers import capture_items, capture_path
 
 from protocol import f1
 

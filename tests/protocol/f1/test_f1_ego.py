@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import capture_items
+from f1_helpers import capture_items
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import capture_items
+from f1_helpers import capture_items
 
 from protocol import f1
 

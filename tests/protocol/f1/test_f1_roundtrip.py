@@ -6,7 +6,7 @@ import struct
 
 import numpy as np
 import pytest
-from conftest import capture_items
+from f1_helpers import capture_items
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
