@@ -47,6 +47,10 @@ def _finite(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
 
 
+def _or_zero(x: float) -> float:
+    return x if math.isfinite(x) else 0.0
+
+
 def _unit(v: tuple[float, float, float]) -> tuple[float, float, float] | None:
     n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     if not n > 1e-9:
@@ -104,6 +108,7 @@ class EgoTracker:
         self.car_id = car_id
         self.state = EgoState()
         self.emitted = 0
+        self.invalid = 0  # motion packets dropped for non-finite position/velocity/time
 
     def feed(self, packet: Packet, receive_time_ns: int = 0) -> Telemetry | None:
         if not isinstance(packet, Packet):
@@ -126,7 +131,7 @@ class EgoTracker:
             return
         s = self.state
         key = "car_telemetry_data"
-        s.speed = p[key, idx, "speed"] / 3.6
+        s.speed = p[key, idx, "speed"] / 3.6  # uint16 km/h: always finite
         s.steer = -_finite(p[key, idx, "steer"], -1.0, 1.0) or 0.0
         s.throttle = _finite(p[key, idx, "throttle"], 0.0, 1.0)
         s.brake = _finite(p[key, idx, "brake"], 0.0, 1.0)
@@ -137,9 +142,9 @@ class EgoTracker:
             return
         s = self.state
         s.lap = p["lap_data", idx, "current_lap_num"]
-        s.lap_distance = p["lap_data", idx, "lap_distance"]
+        s.lap_distance = _or_zero(p["lap_data", idx, "lap_distance"])
         if p.packet_format <= 2020:
-            s.lap_time = p["lap_data", idx, "current_lap_time"]
+            s.lap_time = _or_zero(p["lap_data", idx, "current_lap_time"])
         else:
             s.lap_time = p["lap_data", idx, "current_lap_time_in_ms"] / 1000.0
 
@@ -147,6 +152,12 @@ class EgoTracker:
         if idx >= 22 or (p.packet_format == 2019 and idx >= 20):
             return None  # 255 = spectating / no player car
         k = "car_motion_data"
+        pos = (p[k, idx, "world_position_x"], p[k, idx, "world_position_y"], p[k, idx, "world_position_z"])
+        vel = (p[k, idx, "world_velocity_x"], p[k, idx, "world_velocity_y"], p[k, idx, "world_velocity_z"])
+        session_time = p.session_time
+        if not all(map(math.isfinite, (*pos, *vel, session_time))):
+            self.invalid += 1  # NaN/inf would not survive JSON; a broken packet is dropped, counted
+            return None
         fwd = tuple(p[k, idx, f"world_forward_dir_{a}"] * _DIR_SCALE for a in "xyz")
         rgt = tuple(p[k, idx, f"world_right_dir_{a}"] * _DIR_SCALE for a in "xyz")
         f = _unit(fwd) or (0.0, 0.0, 1.0)
@@ -157,16 +168,12 @@ class EgoTracker:
         return Telemetry(
             car_id=self.car_id,
             receive_time_ns=max(0, int(receive_time_ns)),
-            session_time=p.session_time,
+            session_time=session_time,
             game_frame=p.frame_identifier,
             packet_format=p.packet_format,
             session_uid=p.session_uid,
-            position=Vec3(
-                x=p[k, idx, "world_position_x"], y=p[k, idx, "world_position_y"], z=p[k, idx, "world_position_z"]
-            ),
-            velocity=Vec3(
-                x=p[k, idx, "world_velocity_x"], y=p[k, idx, "world_velocity_y"], z=p[k, idx, "world_velocity_z"]
-            ),
+            position=Vec3(x=pos[0], y=pos[1], z=pos[2]),
+            velocity=Vec3(x=vel[0], y=vel[1], z=vel[2]),
             forward=Vec3(x=f[0], y=f[1], z=f[2]),
             right=Vec3(x=r[0], y=r[1], z=r[2]),
             orientation=Quaternion(w=w, x=qx, y=qy, z=qz),

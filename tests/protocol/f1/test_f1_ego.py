@@ -187,3 +187,19 @@ def test_orientation_from_axes_reproduces_the_axes(yaw: float, pitch: float, rol
     np.testing.assert_allclose(rotate(q, [0, 0, 1]), forward, atol=1e-9)
     np.testing.assert_allclose(rotate(q, [1, 0, 0]), left, atol=1e-9)
     np.testing.assert_allclose(rotate(q, [0, 1, 0]), r[:, 1], atol=1e-9)
+
+
+def test_non_finite_motion_is_dropped_and_counted() -> None:
+    tracker = f1.EgoTracker()
+    rec = f1.new_packet(2025, f1.PacketId.MOTION)
+    rec["car_motion_data"][0]["world_position_x"] = np.float32("nan")
+    assert tracker.feed(f1.decode(f1.encode(rec))) is None
+    assert tracker.invalid == 1 and tracker.emitted == 0
+    lap = f1.new_packet(2019, f1.PacketId.LAP_DATA)
+    lap["lap_data"][0]["lap_distance"] = np.float32("inf")
+    lap["lap_data"][0]["current_lap_time"] = np.float32("nan")
+    tracker.feed(f1.decode(f1.encode(lap)))
+    assert tracker.state.lap_distance == 0.0 and tracker.state.lap_time == 0.0
+    ok = f1.new_packet(2019, f1.PacketId.MOTION)
+    t = tracker.feed(f1.decode(f1.encode(ok)))
+    assert t is not None and Telemetry.from_bytes(t.to_bytes()) == t  # survives its JSON round trip
