@@ -159,42 +159,52 @@ def clock_report(
     pipeline = TelemetryPipeline(clock=sync).start()
     listener = UdpListener(pipeline.submit, host, port).start()
     info: dict = {"port": listener.port}
-    sender = None
-    sent = {"n": 0}
+    proc = None
+    sent: dict = {"sent": 0}
     try:
         if send_capture is not None:
-            from capture_agent.telemetry.replay import load_capture
-            from capture_agent.telemetry.replay import send_capture as _send
+            import json
+            import subprocess
+            import sys
 
-            data = load_capture(send_capture, capture_seconds)
-            if not data:
-                raise ValueError(f"{send_capture} holds no timed datagrams")
-
-            def _run() -> None:
-                sent["n"], _ = _send(data, "127.0.0.1", listener.port, 1.0)
-
-            sender = threading.Thread(target=_run, name="capture-sender", daemon=True)
-            sender.start()
-            seconds = max(seconds, data[-1][0] - data[0][0] + 0.5) if capture_seconds is None else seconds
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            if sender is not None and not sender.is_alive():
-                break
+            cmd = [
+                sys.executable,
+                "-m",
+                "capture_agent.telemetry.replay",
+                str(send_capture),
+                "--port",
+                str(listener.port),
+            ]
+            if capture_seconds is not None:
+                cmd += ["--seconds", str(capture_seconds)]
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # with a sender: until it has sent everything (bounded); without: for ``seconds``
+        end = time.monotonic() + (seconds if proc is None else max(seconds, 3600.0))
+        while time.monotonic() < end and (proc is None or proc.poll() is None):
             time.sleep(0.1)
             if progress is not None:
                 progress(listener.received)
-        if sender is not None:
-            sender.join(timeout=seconds + 5)
+        if proc is not None:
+            out, err = proc.communicate(timeout=30)
+            if proc.returncode != 0:
+                raise RuntimeError(
+                    f"capture sender failed: {err.strip().splitlines()[-1] if err.strip() else proc.returncode}"
+                )
+            sent = json.loads(out.strip().splitlines()[-1])
         time.sleep(0.1)
         pipeline.drain(5.0)
     finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        drops = listener.kernel_drops()
         listener.stop()
         pipeline.stop()
     info.update(
         received=listener.received,
-        sent=sent["n"],
+        sent=sent.get("sent", 0),
+        sender_priority=sent.get("priority"),
         decoded=pipeline.decoded,
         garbage=pipeline.garbage,
-        kernel_drops=None,
+        kernel_drops=drops,
     )
     return sync.report(), info

@@ -62,22 +62,24 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def _axis_plan(src: int, dst: int) -> tuple[int, int, int]:
-    """(halvings, intermediate size, integer factor k) for one axis."""
+    """(halvings, intermediate size, integer factor k) for one axis; (0, 0, 0) = no fast plan.
+
+    Most halvings such that the bilinear step stays mild (≤ MAX_LINEAR_FACTOR) and the final
+    box is at least 2 wide (so the last stage still integrates, as area resampling does).
+    """
     if src <= dst:
         return 0, dst, 1
-    best = (0, dst * max(1, src // dst), max(1, src // dst))
-    n = 0
-    size = src
-    while size // 2 >= dst:
+    best: tuple[int, int, int] | None = None
+    n, size = 0, src
+    while size >= dst:
+        k = size // dst
+        if size / (dst * k) <= MAX_LINEAR_FACTOR and (k >= 2 or best is None):
+            best = (n, dst * k, k)
+        if size // 2 < 2 * dst:  # halving again would leave k < 2
+            break
         n += 1
         size //= 2
-        k = size // dst
-        if size / (dst * k) <= MAX_LINEAR_FACTOR:
-            best = (n, dst * k, k)
-    n, inter, k = best
-    if n == 0 and src / inter > MAX_LINEAR_FACTOR:  # no halving helps: a generic area resize is the honest option
-        return 0, 0, 0
-    return best
+    return best or (0, 0, 0)
 
 
 class AreaResizer:

@@ -78,7 +78,7 @@ class ScreenSource(FrameSource):
             except ImportError:
                 raise UsageError("mss is not installed: pip install mss") from None
             try:
-                self._mss = mss.mss()
+                self._mss = mss.MSS() if hasattr(mss, "MSS") else mss.mss()
             except Exception as exc:  # no display ($DISPLAY unset), no permission
                 raise UsageError(f"screen capture is not available here: {exc}") from None
             if window is not None:

@@ -82,6 +82,27 @@ def paced(
         yield due, payload
 
 
+def raise_priority() -> str:
+    """Make this process a precise clock source: SCHED_FIFO if allowed, else nice −10, else nothing.
+
+    For test/benchmark senders standing in for the game, whose send times are the reference a
+    clock sync is judged against; on a loaded machine an ordinary process wakes up milliseconds
+    late. Returns what it got.
+    """
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        return "SCHED_FIFO"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(-10)
+        return "nice -10"
+    except (AttributeError, OSError):
+        return "normal"
+
+
 def send_capture(
     datagrams: Iterable[tuple[float, bytes]],
     host: str,
@@ -135,3 +156,36 @@ class CaptureFeeder:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m capture_agent.telemetry.replay PCAP --port P``: play a capture to a UDP port like the game."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m capture_agent.telemetry.replay", description=main.__doc__)
+    p.add_argument("capture", type=Path)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=20777)
+    p.add_argument("--seconds", type=float, help="only the first seconds of the capture")
+    p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 0 = as fast as possible")
+    p.add_argument("--loops", type=int, default=1)
+    p.add_argument("--pace", choices=["session", "capture"], default="session")
+    p.add_argument("--normal-priority", action="store_true", help="do not try SCHED_FIFO / nice −10")
+    args = p.parse_args(argv)
+    data = load_capture(args.capture, args.seconds, pace=args.pace)
+    priority = "normal" if args.normal_priority else raise_priority()
+    total = 0
+    first = last = None
+    for _ in range(args.loops):
+        n, sent = send_capture(data, args.host, args.port, args.speed)
+        total += n
+        if sent:
+            first = sent[0] if first is None else first
+            last = sent[-1]
+    print(json.dumps({"sent": total, "priority": priority, "first_ns": first, "last_ns": last}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -56,7 +56,7 @@ class ScreenWriter:
         self.written = 0
         self._stop = threading.Event()
         self._img = np.zeros((height, width, 3), np.uint8)
-        y, x = np.mgrid[0:height, 0:width]
+        _y, x = np.mgrid[0:height, 0:width]
         self._img[:, :, 2] = (x * 255 // width).astype(np.uint8)
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -85,27 +85,12 @@ class ScreenWriter:
         self.buf.close()
 
 
-SENDER = """
-import json, sys, time
-from capture_agent.telemetry.replay import load_capture, send_capture
-path, port, seconds, loops = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
-data = load_capture(path, seconds if seconds > 0 else None)
-total = 0
-for _ in range(loops):
-    n, _ = send_capture(data, "127.0.0.1", port)
-    total += n
-print(json.dumps({"sent": total}), flush=True)
-"""
-
-
 def start_sender(port: int, seconds: float, path: Path = CATALUNYA, loops: int = 1) -> subprocess.Popen:
     """Send the capture to 127.0.0.1:port in real time from a real subprocess (like the game)."""
-    return subprocess.Popen(
-        [PYTHON, "-c", SENDER, str(path), str(port), str(seconds), str(loops)],
-        stdout=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
+    cmd = [PYTHON, "-m", "capture_agent.telemetry.replay", str(path), "--port", str(port), "--loops", str(loops)]
+    if seconds > 0:
+        cmd += ["--seconds", str(seconds)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
 def sender_result(proc: subprocess.Popen, timeout: float) -> dict:

@@ -1,0 +1,120 @@
+"""Area-quality fast downscale, ROI parsing, and the image ring buffer."""
+
+from __future__ import annotations
+
+import threading
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from capture_agent.resize import AreaResizer, FrameProcessor, Roi, _axis_plan, parse_size
+from capture_agent.ring import FrameRing
+
+
+def _scene(h: int = 720, w: int = 1280) -> np.ndarray:
+    """A driver's-view-like test card: gradients, hard edges, text and noise."""
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:h, 0:w]
+    img = np.stack([x * 255 // w, y * 255 // h, ((x + y) % 64) * 4], -1).astype(np.uint8)
+    cv2.circle(img, (w // 2, h // 2), h // 4, (255, 255, 255), 5)
+    cv2.putText(img, "DeepRacing 42", (w // 10, int(h * 0.8)), cv2.FONT_HERSHEY_SIMPLEX, 3, (0, 0, 255), 6)
+    return np.clip(img.astype(int) + rng.integers(-20, 20, img.shape), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("src", [(1280, 720), (1920, 1080), (800, 600), (640, 360), (250, 90)])
+def test_fast_resize_matches_inter_area(src) -> None:
+    img = _scene(src[1], src[0])
+    fast = AreaResizer(src, (200, 66))(img)
+    ref = cv2.resize(img, (200, 66), interpolation=cv2.INTER_AREA)
+    d = np.abs(fast.astype(int) - ref.astype(int))
+    assert fast.shape == (66, 200, 3) and fast.dtype == np.uint8
+    assert d.mean() < (0.6 if src == (1280, 720) else 2.0), d.mean()
+    assert d.max() < 32
+    lin = cv2.resize(img, (200, 66), interpolation=cv2.INTER_LINEAR)
+    if src[0] >= 800:  # a plain bilinear shrink aliases: the fast path must be far closer to area
+        assert d.mean() < 0.2 * np.abs(lin.astype(int) - ref.astype(int)).mean()
+
+
+def test_plan_for_the_paper_size_uses_fast_paths() -> None:
+    assert _axis_plan(1280, 200) == (1, 600, 3)
+    assert _axis_plan(720, 66) == (1, 330, 5)
+    assert "area ÷3x5" in AreaResizer((1280, 720), (200, 66)).describe()
+
+
+def test_processor_crops_and_swaps_bgr() -> None:
+    img = np.zeros((720, 1280, 3), np.uint8)
+    img[360:, :, 2] = 255  # bottom half red in BGR
+    p = FrameProcessor((200, 66), Roi(0, 360, 1280, 360))
+    out = p(img, bgr=True)
+    assert out.shape == (66, 200, 3)
+    assert out[..., 0].min() == 255 and out[..., 2].max() == 0  # RGB now: red channel first
+    bgra = np.dstack([img, np.full((720, 1280), 255, np.uint8)])
+    assert p(bgra).shape == (66, 200, 3)
+    with pytest.raises(ValueError, match="does not fit"):
+        FrameProcessor((200, 66), Roi(100, 100, 1280, 720))(img)
+
+
+@given(st.integers(0, 5000), st.integers(0, 5000), st.integers(1, 5000), st.integers(1, 5000))
+def test_roi_parse_roundtrip(x, y, w, h) -> None:
+    assert Roi.parse(f"{x},{y},{w},{h}") == Roi(x, y, w, h)
+
+
+@given(st.text(max_size=12))
+def test_bad_roi_and_size_strings_raise_value_error(s) -> None:
+    for fn in (Roi.parse, parse_size):
+        try:
+            fn(s)
+        except ValueError as exc:
+            assert str(exc)
+
+
+def test_ring_snapshot_is_last_c_in_order_across_wraparound() -> None:
+    ring = FrameRing(5, (2, 3, 3))
+    assert ring.snapshot(3) is None and ring.latest() is None
+    for i in range(12):
+        ring.insert(np.full((2, 3, 3), i, np.uint8), frame_id=i, capture_time_ns=1000 + i, session_time=i / 10)
+    snap = ring.snapshot(3)
+    assert snap.frame_ids.tolist() == [9, 10, 11]
+    assert snap.images[:, 0, 0, 0].tolist() == [9, 10, 11]
+    assert snap.capture_time_ns.tolist() == [1009, 1010, 1011]
+    np.testing.assert_allclose(snap.session_time, [0.9, 1.0, 1.1])
+    assert ring.snapshot().frame_ids.tolist() == [7, 8, 9, 10, 11]
+    img, fid, t = ring.latest()
+    assert fid == 11 and t == 1011 and img[0, 0, 0] == 11
+    with pytest.raises(ValueError):
+        ring.snapshot(6)
+
+
+def test_ring_snapshots_stay_contiguous_under_a_concurrent_writer() -> None:
+    ring = FrameRing(8, (66, 200, 3))
+    stop = threading.Event()
+    n = {"i": 0}
+
+    def writer() -> None:
+        img = np.zeros((66, 200, 3), np.uint8)
+        while not stop.is_set() and n["i"] < 200_000:
+            img[...] = n["i"] % 256
+            ring.insert(img, n["i"], n["i"])
+            n["i"] += 1
+
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        while ring.total < 4 and t.is_alive():
+            pass
+        checked = 0
+        for _ in range(3000):
+            s = ring.snapshot(4)
+            if s is None:
+                continue
+            assert np.all(np.diff(s.frame_ids) == 1)
+            assert all(int(s.images[k, 0, 0, 0]) == s.frame_ids[k] % 256 for k in range(4))
+            assert all(int(s.images[k, -1, -1, -1]) == s.frame_ids[k] % 256 for k in range(4))
+            checked += 1
+        assert checked > 100
+    finally:
+        stop.set()
+        t.join()

@@ -1,0 +1,156 @@
+"""UDP telemetry: real sockets, garbage counted and ignored, every datagram stamped and recorded,
+and the clock sync on the real F1 25 capture replayed in real time from another process."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from pathlib import Path
+
+import pytest
+from ca_helpers import CATALUNYA, sender_result, start_sender
+
+from capture_agent.telemetry.pipeline import TelemetryPipeline
+from capture_agent.telemetry.replay import CaptureFeeder, load_capture
+from capture_agent.telemetry.udp import UdpListener
+from protocol import f1
+from protocol.clock import ClockSync
+from protocol.recording import RecordingWriter, open_recording
+
+needs_capture = pytest.mark.skipif(not CATALUNYA.is_file(), reason=f"real capture {CATALUNYA} not available")
+
+
+def _motion(session_time: float, frame: int, x: float) -> bytes:
+    rec = f1.new_packet(2019, f1.PacketId.MOTION)
+    rec["header"]["session_time"] = session_time
+    rec["header"]["frame_identifier"] = frame
+    rec["header"]["session_uid"] = 77
+    rec["car_motion_data"][0]["world_position_x"] = x
+    rec["car_motion_data"][0]["world_forward_dir_z"] = 32767
+    rec["car_motion_data"][0]["world_right_dir_x"] = 32767
+    return f1.encode(rec)
+
+
+def _wait(cond, timeout: float = 10.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+def test_garbage_datagrams_are_counted_and_ignored(tmp_path: Path) -> None:
+    path = tmp_path / "t.mcap"
+    rec = RecordingWriter(path, car_id="5")
+    pipe = TelemetryPipeline("5", recorder=rec).start()
+    listener = UdpListener(pipe.submit, "127.0.0.1", 0).start()
+    garbage = [b"", b"x", os.urandom(7), os.urandom(1343), b"\xe3\x07" + os.urandom(40), _motion(1.0, 1, 0.0)[:-10]]
+    good = [_motion(1.0 + k / 60, k + 1, float(k)) for k in range(30)]
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        t_before = time.monotonic_ns()
+        for k, g in enumerate(good):
+            sock.sendto(g, ("127.0.0.1", listener.port))
+            sock.sendto(garbage[k % len(garbage)], ("127.0.0.1", listener.port))
+        assert _wait(lambda: pipe.decoded + pipe.garbage >= 60)
+        assert pipe.drain()
+    finally:
+        sock.close()
+        listener.stop()
+        pipe.stop()
+    stats = rec.close()
+    assert listener.received == 60
+    assert pipe.decoded == 30 and pipe.garbage == 30
+    assert sum(pipe.rejections.values()) == 30 and len(pipe.rejections) >= 2
+    assert pipe.telemetry_count == 30 and pipe.latest.position.x == 29.0
+    assert listener.kernel_drops() in (0, None)
+    assert stats["telemetry/raw"].written == 30 and stats["telemetry"].written == 30
+    r = open_recording(path)
+    dgrams = list(r.datagrams())
+    assert [p for _, p in dgrams] == good  # only the valid ones, in order, byte for byte
+    times = [t for t, _ in dgrams]
+    assert times == sorted(times) and t_before <= times[0] <= time.monotonic_ns()
+    tel = list(r.telemetry())
+    assert [t.position.x for t in tel] == [float(k) for k in range(30)]
+    assert all(t.car_id == "5" and t.session_uid == 77 for t in tel)
+
+
+def test_receive_stamps_are_monotonic_clock_at_arrival() -> None:
+    got: list[tuple[int, bytes]] = []
+    listener = UdpListener(lambda t, p: got.append((t, p)), "127.0.0.1", 0).start()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = []
+    try:
+        for k in range(20):
+            sent.append(time.monotonic_ns())
+            sock.sendto(k.to_bytes(4, "little"), ("127.0.0.1", listener.port))
+            time.sleep(0.002)
+        assert _wait(lambda: len(got) == 20)
+    finally:
+        sock.close()
+        listener.stop()
+    for s, (t, _p) in zip(sent, got, strict=True):
+        assert s <= t < s + 50_000_000  # after the send, well within 50 ms
+    assert [int.from_bytes(p, "little") for _, p in got] == list(range(20))
+
+
+def test_udp_port_in_use_is_a_usage_error() -> None:
+    from protocol.errors import UsageError
+
+    a = UdpListener(lambda t, p: None, "127.0.0.1", 0)
+    try:
+        with pytest.raises(UsageError, match="cannot listen"):
+            UdpListener(lambda t, p: None, "127.0.0.1", a.port)
+    finally:
+        a.stop()
+
+
+@needs_capture
+def test_capture_feeder_fast_feeds_every_timed_datagram() -> None:
+    pipe = TelemetryPipeline()
+    pipe.start()
+    feeder = CaptureFeeder(CATALUNYA, pipe.submit, speed=0).start()
+    assert feeder.done.wait(60)
+    assert pipe.drain(30)
+    pipe.stop()
+    n = len(load_capture(CATALUNYA))
+    assert feeder.fed == n and pipe.decoded == n and pipe.garbage == 0
+    assert pipe.telemetry_count > 300
+
+
+def _clock_on_capture(seconds: float) -> tuple:
+    sync = ClockSync(window_s=3600, max_points=100_000)
+    pipe = TelemetryPipeline(clock=sync).start()
+    listener = UdpListener(pipe.submit, "127.0.0.1", 0).start()
+    try:
+        proc = start_sender(listener.port, seconds)
+        result = sender_result(proc, timeout=seconds + 60)
+        assert _wait(lambda: pipe.decoded + pipe.garbage >= result["sent"], 10)
+        pipe.drain()
+    finally:
+        listener.stop()
+        pipe.stop()
+    return sync.report(), listener, result
+
+
+def _check_clock(rep, listener, result, seconds: float) -> None:
+    assert listener.received == result["sent"] == len(load_capture(CATALUNYA, seconds))
+    assert rep.span_s > seconds * 0.9
+    assert abs(rep.slope - 1.0) < 1e-4, rep
+    assert rep.residual_ms["p99"] <= 2.0, rep.residual_ms
+    assert rep.r2 > 0.999999
+
+
+@needs_capture
+def test_clock_sync_on_real_capture_5s() -> None:
+    rep, listener, result = _clock_on_capture(5.0)
+    _check_clock(rep, listener, result, 5.0)
+
+
+@needs_capture
+@pytest.mark.slow
+def test_clock_sync_on_real_capture_20s() -> None:
+    rep, listener, result = _clock_on_capture(20.0)
+    _check_clock(rep, listener, result, 20.0)
