@@ -1,0 +1,60 @@
+"""The learning CLI end to end in subprocesses: collect → label → train → evaluate-openloop → export."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "launcher.main", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_pipeline_smoke(tmp_path):
+    rec, ds, tr, ev, ex = (tmp_path / n for n in ("rec", "ds", "train", "eval", "export"))
+    r = run("collect", "--out", str(rec), "--sessions", "2", "--seconds", "4", "--perturb-every", "0", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert len(json.loads(r.stdout)["sessions"]) == 2
+    r = run("label", str(rec), "--out", str(ds), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    manifest = json.loads((ds / "manifest.json").read_text())
+    assert manifest["format_version"] == 1 and manifest["split"]["val_recordings"] == [1]
+    r = run("train", "bezier_no3d", "--data", str(ds), "--out", str(tr), "--epochs", "1", "--train-limit", "16",
+            "--batch-size", "8", "--no-progress")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert (tr / "best.pt").is_file() and (tr / "last.pt").is_file() and (tr / "log.csv").is_file()
+    r = run("evaluate-openloop", str(tr / "best.pt"), "--data", str(ds), "--out", str(ev), "--limit", "32",
+            "--no-progress")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    report = json.loads((ev / "report.json").read_text())
+    assert report["rows"][0]["model"] == "bezier_no3d" and report["rows"][0]["ade_m"] > 0
+    assert (ev / "paths.png").is_file() and (ev / "report.md").is_file()
+    r = run("export", str(tr / "best.pt"), "--out", str(ex), "--format", "onnx", "torchscript", "--half")
+    assert r.returncode == 0, r.stderr
+    assert (ex / "best.onnx").is_file() and (ex / "best.ts").is_file() and (ex / "best.half.pt").is_file()
+    assert json.loads((ex / "best.onnx.json").read_text())["architecture"] == "bezier"
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("train", "bezier", "--data", "/nonexistent/ds"), "does not exist"),
+        (("label", "/nonexistent/x.mcap", "--out", "/tmp/never"), "does not exist"),
+        (("evaluate-openloop", "/nonexistent/m.pt", "--data", "/nonexistent"), "does not exist"),
+        (("export", "/nonexistent/m.pt"), "does not exist"),
+        (("collect", "--size", "200by66"), "WIDTHxHEIGHT"),
+    ],
+)
+def test_clear_errors(args, message):
+    r = run(*args, timeout=60)
+    assert r.returncode == 2
+    assert message in r.stderr
+    assert "Traceback" not in r.stderr
