@@ -49,6 +49,12 @@ def register(subparsers) -> None:
     p.add_argument(
         "--no-watch-server", dest="watch_server", action="store_false", default=None, help="do not require a server"
     )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        default=None,
+        help="drive a lockstep simulator (deepracing sim --lockstep): exactly one command per prediction",
+    )
     p.add_argument("--tick-hz", type=float, help="least command rate between predictions (default 60)")
     p.add_argument("--status-interval", type=float, dest="status_interval_s", help="seconds between status lines")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
@@ -76,6 +82,7 @@ _FLAGS = (
     "compensate_latency",
     "watch_server",
     "tick_hz",
+    "lockstep",
     "status_interval_s",
 )
 

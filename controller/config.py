@@ -68,6 +68,11 @@ class ControllerSettings(BaseSettings):
     safe_brake: float = Field(default=0.5, ge=0, le=1, description="brake of the safe command (steer 0, throttle 0)")
     watch_server: bool = Field(default=True, description="require a live server (liveliness) to steer")
     # --- loop
+    lockstep: bool = Field(
+        default=False,
+        description="for a lockstep simulator (each command advances it): one command per prediction, "
+        "no ticks, no age limits, no latency compensation",
+    )
     tick_hz: float = Field(
         default=60.0, ge=1, le=1000, description="a command is sent on every prediction and at least this often"
     )

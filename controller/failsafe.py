@@ -7,6 +7,7 @@ brake ``safe_brake``):
 3. the prediction is older than ``stale_after_ms`` (age from frame capture on one host, or from
    arrival here across machines, see ``age_reference``);
 4. no telemetry yet, or telemetry older than ``telemetry_stale_after_ms`` (speed unknown).
+In lockstep the two age limits are off (the simulated world waits for the loop).
 """
 
 from __future__ import annotations
@@ -20,10 +21,11 @@ class FailSafeRules:
     telemetry_stale_after_ms: float = 250.0
     watch_server: bool = True
     age_reference: str = "capture"  # or "receive"
+    check_age: bool = True  # off in lockstep: the simulated world waits, wall-clock age means nothing
 
     @classmethod
     def from_settings(cls, s) -> FailSafeRules:  # s: controller.config.ControllerSettings
-        return cls(s.stale_after_ms, s.telemetry_stale_after_ms, s.watch_server, s.age_reference)
+        return cls(s.stale_after_ms, s.telemetry_stale_after_ms, s.watch_server, s.age_reference, not s.lockstep)
 
     def prediction_age_ms(self, now_ns: int, capture_ns: int, received_ns: int) -> float:
         ref = capture_ns if self.age_reference == "capture" else received_ns
@@ -47,11 +49,11 @@ class FailSafeRules:
         if prediction is None:
             return "waiting for the first prediction"
         age = self.prediction_age_ms(now_ns, *prediction)
-        if age > self.stale_after_ms:
+        if self.check_age and age > self.stale_after_ms:
             return f"prediction stale ({age:.0f} ms > {self.stale_after_ms:g} ms)"
         if telemetry_received_ns is None:
             return "waiting for telemetry"
         t_age = (now_ns - telemetry_received_ns) / 1e6
-        if t_age > self.telemetry_stale_after_ms:
+        if self.check_age and t_age > self.telemetry_stale_after_ms:
             return f"telemetry stale ({t_age:.0f} ms)"
         return None

@@ -13,6 +13,10 @@ Timing carried by each command (all ``time.monotonic_ns``):
 * the server's stages (transport, queue, preprocess, model) are copied from the prediction.
 The first command that carries a new ``source_frame_id`` is the one that measures that frame's
 latency; later ones re-issue the same prediction.
+
+Lockstep (``lockstep = true``, for ``deepracing sim --lockstep``, where every joystick command
+advances the world): exactly one command per prediction, no ticks, no age limits and no latency
+compensation — the simulated world waits for the loop, so wall-clock age means nothing there.
 """
 
 from __future__ import annotations
@@ -182,22 +186,33 @@ class ControllerNode:
 
     # ------------------------------------------------------------ loop
     def run(self, stop: threading.Event, duration_s: float | None = None) -> int:
+        """The control loop; returns when ``stop`` is set or after ``duration_s`` seconds."""
         period_ns = int(1e9 / self.s.tick_hz)
+        lockstep = self.s.lockstep
         last_pub = 0
         last_reason: str | None = "start"
-        last_control_ns: int | None = None
+        last_control: tuple[int, float] | None = None  # (monotonic ns, telemetry session time)
         t_start = time.monotonic()
         next_status = t_start + self.s.status_interval_s
         last_status = (t_start, 0, 0)
+        servers = 0
         while not stop.is_set():
+            if duration_s is not None and time.monotonic() - t_start >= duration_s:
+                break
+            if self.s.status_interval_s and time.monotonic() >= next_status:
+                last_status = self._status(last_status, servers)
+                next_status = time.monotonic() + self.s.status_interval_s
             now = time.monotonic_ns()
             with self._lock:
                 pred = self._pred
-            wake_at = last_pub + period_ns
-            if pred is not None:
-                deadline = self.rules.prediction_deadline_ns(pred.msg.capture_time_ns, pred.received_ns)
-                if deadline > now:
-                    wake_at = min(wake_at, deadline)
+            if lockstep:
+                wake_at = now + 250_000_000  # only new predictions matter; wake now and then for stop/status
+            else:
+                wake_at = last_pub + period_ns
+                if pred is not None:
+                    deadline = self.rules.prediction_deadline_ns(pred.msg.capture_time_ns, pred.received_ns)
+                    if deadline > now:
+                        wake_at = min(wake_at, deadline)
             self._wake.wait(max(0.0, (wake_at - now) / 1e9))
             self._wake.clear()
             if stop.is_set():
@@ -211,35 +226,39 @@ class ControllerNode:
             reason = self.rules.reason(
                 now, servers, None if pred is None else (pred.msg.capture_time_ns, pred.received_ns), tel_ns
             )
-            due = now - last_pub >= period_ns
-            if not (new_pred or due or reason != last_reason):
+            if lockstep:
+                if not new_pred:
+                    continue  # each command advances a lockstep world: exactly one per prediction
+            elif not (new_pred or now - last_pub >= period_ns or reason != last_reason):
                 continue
             if reason is None:
                 assert pred is not None and tel is not None
-                dt = 0.0 if last_control_ns is None else (now - last_control_ns) / 1e9
+                dt = self._dt(last_control, now, tel, lockstep)
                 cmd, received_ns = self._follow(pred, tel, yaw_rate, now, dt), pred.received_ns
-                last_control_ns = now
+                last_control = (now, tel.session_time)
             else:
                 if last_reason is None:
                     log.warning("safe command: %s", reason)
                 self._count_safe(reason)
                 cmd, received_ns = self._safe(reason, pred), None
                 self.speed_law.reset()
-                last_control_ns = None
+                last_control = None
             last_reason = reason
             self._publish(cmd, received_ns)
             last_pub = time.monotonic_ns()
-            if self.s.status_interval_s and time.monotonic() >= next_status:
-                last_status = self._status(last_status, servers)
-                next_status = time.monotonic() + self.s.status_interval_s
-            if duration_s is not None and time.monotonic() - t_start >= duration_s:
-                break
         return 0
+
+    @staticmethod
+    def _dt(last: tuple[int, float] | None, now: int, tel: Telemetry, lockstep: bool) -> float:
+        """Seconds since the last followed command: wall time, or game time in lockstep (the world waits)."""
+        if last is None:
+            return 0.0
+        return max(0.0, tel.session_time - last[1]) if lockstep else (now - last[0]) / 1e9
 
     def _follow(self, pred: _PredictionIn, tel: Telemetry, yaw_rate: float, now: int, dt: float) -> Command:
         msg = pred.msg
         latency_s = 0.0
-        if self.s.compensate_latency:
+        if self.s.compensate_latency and not self.s.lockstep:  # a lockstep world did not move meanwhile
             ref = msg.capture_time_ns if self.s.age_reference == "capture" else pred.received_ns
             latency_s = max(0.0, (now - ref) / 1e9)
         c = control(pred.points, msg.horizon_s, tel.speed, self.params, self.speed_law, yaw_rate, latency_s, dt)

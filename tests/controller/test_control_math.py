@@ -243,6 +243,10 @@ def test_failsafe_reasons_in_order():
     assert R.reason(now, 1, (now, now), None) == "waiting for telemetry"
     assert R.reason(now, 1, (now, now), now - 300 * MS).startswith("telemetry stale")
     assert FailSafeRules(watch_server=False).reason(now, 0, (now, now), now) is None
+    # lockstep: the world waits for the loop, so age limits are off (the server must still be alive)
+    lock = FailSafeRules(check_age=False)
+    assert lock.reason(now, 1, (now - 10_000 * MS, now - 10_000 * MS), now - 10_000 * MS) is None
+    assert lock.reason(now, 0, (now, now), now) == "no inference server alive"
     # across machines: age from arrival here, whatever the remote capture clock says
     remote = FailSafeRules(age_reference="receive")
     assert remote.reason(now, 1, (123, now - 50 * MS), now) is None

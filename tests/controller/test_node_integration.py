@@ -114,6 +114,16 @@ class Loop:
         assert wait_for(lambda: self.commands, 20.0), "controller sent nothing within 20 s"
         return p
 
+    def start_controller_quiet(self, *extra: str) -> subprocess.Popen:
+        """Start a controller that may stay silent (lockstep): wait for its liveliness token instead."""
+        cmd = [str(BIN / "deepracing"), "controller", "--car", self.car, "--connect", self.endpoint, *extra]
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.procs.append(p)
+        key = keys.alive("controller", self.car)
+        alive = wait_for(lambda: [r for r in self.session.liveliness().get(key, timeout=0.3) if r.ok is not None], 20.0)
+        assert alive, "controller not alive within 20 s"
+        return p
+
     def start_source(self, *extra: str, name: str = "fake") -> subprocess.Popen:
         cmd = [sys.executable, str(SOURCE), "--connect", self.endpoint, "--car", self.car, "--name", name, *extra]
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -268,3 +278,29 @@ def test_controller_never_imports_torch():
         "assert 'torch' not in sys.modules, 'torch imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_sends_exactly_one_command_per_prediction(loop):
+    # a lockstep world advances once per command: no ticks, no safe chatter, no wall-clock age limits
+    p = loop.start_controller_quiet("--lockstep")
+    time.sleep(0.5)
+    assert not loop.since(0), "lockstep controller sent commands before any prediction"
+    # predictions 300 ms "old" at 20 Hz: a slow model in a world that waits for it
+    src = loop.start_source("--rate", "20", "--pipeline-ms", "300")
+    assert first_normal(loop, 0, 15.0)
+    time.sleep(1.5)
+    src.send_signal(signal.SIGSTOP)
+    time.sleep(0.3)
+    with loop.lock:
+        cmds = [c for _, c in loop.commands]
+        preds = len(loop.predictions)
+    time.sleep(0.4)
+    assert len(loop.since(0)) == len(cmds), "commands kept coming without predictions"
+    with_cont(src)
+    assert all(not c.safe for c in cmds)
+    frames = [c.source_frame_id for c in cmds]
+    assert len(frames) == len(set(frames)), "a prediction was followed twice"
+    assert preds - 2 <= len(cmds) <= preds
+    p.send_signal(signal.SIGTERM)
+    p.communicate(timeout=10)
