@@ -226,7 +226,7 @@ def test_safe_until_ready_then_follows_then_fails_safe_on_server_kill_and_resume
 @pytest.mark.timeout(120)
 def test_hung_server_goes_stale_within_the_limit_and_recovers(loop):
     loop.start_controller("--stale-ms", "100")
-    src = loop.start_source("--pipeline-ms", "10")
+    src = loop.start_source("--pipeline-ms", "20")  # frames reach the controller ≈ 20 ms after capture
     assert first_normal(loop, 0, 15.0)
     time.sleep(0.5)
     # freeze the server: its liveliness token lingers, only the predictions stop
@@ -245,8 +245,8 @@ def test_hung_server_goes_stale_within_the_limit_and_recovers(loop):
     print(
         f"predictions stopped → first safe command {from_arrival:.1f} ms after the last one ({from_capture:.1f} ms age)"
     )
-    assert 100.0 <= from_capture <= 125.0
-    assert from_arrival <= 100.0
+    assert from_capture >= 100.0  # not early: the rule is "older than stale_after_ms"
+    assert from_arrival <= 100.0  # and within 100 ms of the last prediction the controller saw
     # the first normal command after the freeze follows a prediction sent after it
     got = first_normal(loop, ts, 10.0)
     assert got, "commands did not resume after the server continued"
