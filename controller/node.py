@@ -96,7 +96,8 @@ class ControllerNode:
         self._entities: list[object] = []
         self._pub = None
         self._sequence = 0
-        self._controller_ms: deque[float] = deque(maxlen=2000)
+        self._controller_ms: deque[float] = deque(maxlen=2000)  # first command of each frame only
+        self._last_frame: int | None = None
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -299,7 +300,9 @@ class ControllerNode:
         cmd.publish_time_ns = time.monotonic_ns()
         if received_ns is not None:
             cmd.timing.controller_ms = (cmd.publish_time_ns - received_ns) / 1e6
-            self._controller_ms.append(cmd.timing.controller_ms)
+            if cmd.source_frame_id != self._last_frame:  # re-issues of a prediction measure nothing new
+                self._controller_ms.append(cmd.timing.controller_ms)
+                self._last_frame = cmd.source_frame_id
         if cmd.capture_time_ns is not None and self.s.age_reference == "capture":
             cmd.timing.total_ms = (cmd.publish_time_ns - cmd.capture_time_ns) / 1e6
         self._pub.put(cmd.to_bytes())
