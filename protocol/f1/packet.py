@@ -8,7 +8,6 @@ are read straight from the buffer with precompiled ``struct`` unpackers at the d
 
 from __future__ import annotations
 
-import functools
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -56,9 +55,14 @@ _STRUCT_CODES.update({"f4": "f", "f8": "d", "b1": "?"})
 
 def _leaf_struct(dt: np.dtype) -> struct.Struct | None:
     if dt.kind == "S":
-        return None
+        return struct.Struct(f"<{dt.itemsize}s")
     code = _STRUCT_CODES.get(f"{dt.kind}{dt.itemsize}")
     return struct.Struct("<" + code) if code else None
+
+
+def _chars_reader(unpack: Callable[..., tuple]) -> Callable[[Buffer, int], tuple]:
+    """Like numpy's 'S' fields: the bytes without their trailing NULs."""
+    return lambda buf, offset: (unpack(buf, offset)[0].rstrip(b"\0"),)
 
 
 class Layout:
@@ -88,15 +92,15 @@ class Layout:
         self.size = dtype.itemsize
         self.header_dtype = dtype.fields["header"][0]
         self.to_python = converter(dtype)
-        self._accessors: dict[Any, Callable[[Buffer], tuple] | None] = {}
+        self._accessors: dict[Any, tuple[Callable[[Buffer, int], tuple], int] | None] = {}
         hf = self.header_dtype.fields
         self.off_session_uid = hf["session_uid"][1]
         self.off_session_time = hf["session_time"][1]
         self.off_frame = hf["frame_identifier"][1]
         self.off_player = hf["player_car_index"][1]
 
-    def accessor(self, key: Any) -> Callable[[Buffer], tuple] | None:
-        """unpack(buffer) -> (value,) for a scalar leaf named by ``key``; None if not a scalar leaf."""
+    def accessor(self, key: Any) -> tuple[Callable[[Buffer, int], tuple], int] | None:
+        """(unpack_from, offset) for a scalar leaf named by ``key``; None if not a scalar leaf."""
         try:
             return self._accessors[key]
         except KeyError:
@@ -105,7 +109,7 @@ class Layout:
         dt, offset = self.dtype, 0
         if path and isinstance(path[0], str) and path[0] not in dt.names:
             path = ("header", *path) if path[0] in self.header_dtype.names else path
-        result: Callable[[Buffer], tuple] | None = None
+        result: tuple[Callable[[Buffer, int], tuple], int] | None = None
         try:
             for part in path:
                 if isinstance(part, str):
@@ -124,8 +128,8 @@ class Layout:
                     dt = np.dtype((base, shape[1:])) if len(shape) > 1 else base
             if dt.names is None and dt.subdtype is None:
                 s = _leaf_struct(dt)
-                if s is not None:
-                    result = functools.partial(s.unpack_from, offset=offset)
+                if s is not None:  # (reader, offset): a tuple call beats a keyword partial
+                    result = (_chars_reader(s.unpack_from) if dt.kind == "S" else s.unpack_from, offset)
         except (KeyError, TypeError) as exc:
             raise KeyError(f"{self.name} ({self.packet_format}) has no field {key!r}") from exc
         self._accessors[key] = result
@@ -173,7 +177,7 @@ class Packet:
         """``packet["car_motion_data", 3, "world_position_x"]``: scalar leaves via struct, else numpy."""
         acc = self._acc.get(key) or self.layout.accessor(key)
         if acc is not None:
-            return acc(self.buffer)[0]
+            return acc[0](self.buffer, acc[1])[0]
         value: Any = self.data
         path = key if isinstance(key, tuple) else (key,)
         if isinstance(path[0], str) and path[0] not in self.layout.dtype.names:
