@@ -10,6 +10,8 @@ whole session. Here the same regression runs online over a sliding window, made 
   samples (an upper envelope in session time); ``mode="robust"`` keeps the centred fit.
 * **duplicates** — the game sends several packets per simulation frame with one session time;
   only the first (least delayed) of each is used.
+* **a short history** — until the window spans ``min_span_s`` (2 s) the slope is held at 1 and
+  only the offset is fitted, so early estimates do not swing with an ill-conditioned slope.
 * **a new session** — a changed ``session_uid`` resets at once; a jump in session time (restart,
   pause, flashback) resets once ``confirm`` consecutive samples agree on the new offset, so a
   single wild sample is rejected instead.
@@ -129,7 +131,7 @@ class ClockSync:
         confirm: int = 3,
         mode: Literal["robust", "envelope"] = "robust",
         envelope_quantile: float = 0.9,
-        min_span_s: float = 0.05,
+        min_span_s: float = 2.0,
     ):
         if mode not in ("robust", "envelope"):
             raise ValueError(f"mode {mode!r} is not 'robust' or 'envelope'")
@@ -226,10 +228,17 @@ class ClockSync:
         self._since_fit = 0
         x_ns, y = self._window()
         if x_ns.size < 2 or (x_ns[-1] - x_ns[0]) < self.min_span_s * _NS:
-            if x_ns.size:  # too short to fit a slope: slope 1 through the least-delayed sample
+            if x_ns.size:  # too short for a trustworthy slope: slope 1 (the game's clock runs at real time)
                 ref = int(x_ns[0])
                 offsets = y - (x_ns - ref) / _NS
-                self._line = _Line(ref, float(offsets.max()), 1.0, 1, int(x_ns.size))
+                if self.mode == "envelope":
+                    a = float(np.quantile(offsets, self.envelope_quantile))
+                else:
+                    med = float(np.median(offsets))
+                    mad = float(np.median(np.abs(offsets - med))) * _MAD_SCALE
+                    keep = np.abs(offsets - med) <= self.mad_k * max(mad, 50e-6)
+                    a = float(offsets[keep].mean()) if keep.any() else med
+                self._line = _Line(ref, a, 1.0, 1, int(x_ns.size))
             return
         ref = int(x_ns[0])
         x = (x_ns - ref) / _NS
