@@ -71,7 +71,10 @@ class Telemetry(_Message):
     position: Vec3 = Field(default_factory=Vec3)
     velocity: Vec3 = Field(default_factory=Vec3)
     forward: Vec3 = Field(default_factory=lambda: Vec3(x=0.0, y=0.0, z=1.0), description="unit vector")
-    right: Vec3 = Field(default_factory=lambda: Vec3(x=1.0, y=0.0, z=0.0), description="unit vector")
+    right: Vec3 = Field(
+        default_factory=lambda: Vec3(x=-1.0, y=0.0, z=0.0),
+        description="unit vector; the game world is right-handed with y up, so facing +z the right side is -x",
+    )
     orientation: Quaternion = Field(default_factory=Quaternion)
     speed: float = Field(default=0.0, description="m/s")
     steer: float = Field(
