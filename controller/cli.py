@@ -140,7 +140,7 @@ def _run(args: argparse.Namespace) -> int:
     st = node.stats
     print(
         f"deepracing controller: stopped after {st.commands} commands ({st.safe} safe), {st.predictions} predictions, "
-        f"{st.telemetry} telemetry messages, {st.bad_messages} malformed",
+        f"{st.telemetry} telemetry messages, {st.bad_messages} malformed, {st.errors} unfollowable",
         flush=True,
     )
     return 0

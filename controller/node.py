@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -72,6 +73,7 @@ class Stats:
     stale: int = 0
     no_server: int = 0
     waiting: int = 0
+    errors: int = 0
 
 
 class ControllerNode:
@@ -161,6 +163,8 @@ class ControllerNode:
         now = time.monotonic_ns()
         try:
             msg = Telemetry.from_bytes(payload)
+            if not all(math.isfinite(v) for v in (msg.speed, msg.session_time, msg.forward.x, msg.forward.z)):
+                raise ValueError("non-finite speed, time or heading")
         except ValueError as exc:
             self.stats.bad_messages += 1
             log.warning("ignoring malformed telemetry: %s", str(exc).splitlines()[0])
@@ -232,12 +236,18 @@ class ControllerNode:
                     continue  # each command advances a lockstep world: exactly one per prediction
             elif not (new_pred or now - last_pub >= period_ns or reason != last_reason):
                 continue
+            cmd = None
             if reason is None:
                 assert pred is not None and tel is not None
                 dt = self._dt(last_control, now, tel, lockstep)
-                cmd, received_ns = self._follow(pred, tel, yaw_rate, now, dt), pred.received_ns
-                last_control = (now, tel.session_time)
-            else:
+                try:
+                    cmd, received_ns = self._follow(pred, tel, yaw_rate, now, dt), pred.received_ns
+                    last_control = (now, tel.session_time)
+                except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+                    # a prediction the math cannot follow must not take the loop down: fail safe
+                    self.stats.errors += 1
+                    reason = f"cannot follow the prediction ({str(exc).splitlines()[0]})"
+            if cmd is None:
                 if last_reason is None:
                     log.warning("safe command: %s", reason)
                 self._count_safe(reason)

@@ -32,6 +32,7 @@ class PursuitParams:
     samples: int = 60
     speed_scale: float = 1.0
     rear_axle_offset_m: float = 1.7
+    max_reference_speed_mps: float = 120.0
     traction_cap: bool = True
     lateral_grip_mps2: float = 14.2
     lateral_grip_per_v2: float = 0.0049
@@ -47,6 +48,7 @@ class PursuitParams:
             samples=s.samples,
             speed_scale=s.speed_scale,
             rear_axle_offset_m=s.rear_axle_offset_m,
+            max_reference_speed_mps=s.max_reference_speed_mps,
             traction_cap=s.traction_cap,
             lateral_grip_mps2=s.lateral_grip_mps2,
             lateral_grip_per_v2=s.lateral_grip_per_v2,
@@ -71,10 +73,17 @@ def lookahead_distance(speed: float, p: PursuitParams) -> float:
 
 
 def sample_prediction(control_points: np.ndarray, horizon_s: float, samples: int) -> tuple[np.ndarray, np.ndarray]:
-    """(samples, 2) points and (samples,) speeds (m/s) at uniform curve parameters."""
+    """(samples, 2) points and (samples,) speeds (m/s) at uniform curve parameters.
+
+    Raises ValueError when the curve does not evaluate to finite numbers (absurd model output), so
+    the caller fails safe instead of steering by inf/NaN.
+    """
     P = np.asarray(control_points, dtype=np.float64)
-    pts = bezier.evaluate(P, samples)
-    speeds = np.linalg.norm(bezier.derivative_seconds(P, samples, horizon_s), axis=-1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        pts = bezier.evaluate(P, samples)
+        speeds = np.linalg.norm(bezier.derivative_seconds(P, samples, horizon_s), axis=-1)
+    if not (np.isfinite(pts).all() and np.isfinite(speeds).all()):
+        raise ValueError("the predicted curve does not evaluate to finite points and speeds")
     return pts, speeds
 
 
@@ -105,7 +114,7 @@ def track(
         lookahead_m=la,
         lookahead_point=(float(pts[idx, 0]), float(pts[idx, 1])),
         lookahead_index=idx,
-        reference_speed=float(speeds[idx] * params.speed_scale),
+        reference_speed=float(min(speeds[idx] * params.speed_scale, params.max_reference_speed_mps)),
     )
 
 

@@ -16,7 +16,8 @@ from controller.speed_law import BangBang, PiSpeed
 from protocol import bezier
 from protocol.messages import Telemetry, Vec3
 
-P = PursuitParams(rear_axle_offset_m=0.0)  # pure geometry: the arc starts at the curve's origin
+# pure geometry: the arc starts at the curve's origin, and reference speeds are not clamped
+P = PursuitParams(rear_axle_offset_m=0.0, max_reference_speed_mps=1e9)
 speeds = st.floats(0.0, 90.0)
 horizons = st.floats(0.5, 3.0)
 
@@ -250,3 +251,12 @@ def test_failsafe_reasons_in_order():
     # across machines: age from arrival here, whatever the remote capture clock says
     remote = FailSafeRules(age_reference="receive")
     assert remote.reason(now, 1, (123, now - 50 * MS), now) is None
+
+
+def test_absurd_predictions_raise_instead_of_steering_by_inf():
+    huge = np.array([[0.0, 0.0], [1e300, 1e300], [-1e300, 1e300], [1e300, -1e300]])
+    with pytest.raises(ValueError, match="finite"):
+        track(huge, 1e-300, 30.0, P)
+    clamped = PursuitParams()
+    fast = track(straight(1000.0), 1.0, 30.0, clamped)  # 1000 m/s along the curve
+    assert fast.reference_speed == clamped.max_reference_speed_mps == 120.0

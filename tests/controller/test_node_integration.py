@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import select
 import signal
 import socket
@@ -81,7 +82,10 @@ class Loop:
 
     def _on_prediction(self, sample) -> None:
         now = time.monotonic_ns()
-        p = Prediction.from_bytes(sample.payload.to_bytes())
+        try:
+            p = Prediction.from_bytes(sample.payload.to_bytes())
+        except ValueError:  # the malformed-input test sends garbage on purpose
+            return
         with self.lock:
             self.predictions.append((now, p.capture_time_ns))
 
@@ -304,3 +308,50 @@ def test_lockstep_sends_exactly_one_command_per_prediction(loop):
     assert preds - 2 <= len(cmds) <= preds
     p.send_signal(signal.SIGTERM)
     p.communicate(timeout=10)
+
+
+@pytest.mark.timeout(60)
+def test_malformed_inputs_never_crash_the_controller(loop):
+    p = loop.start_controller("--no-watch-server")
+    pred_pub = loop.session.declare_publisher(keys.prediction(loop.car))
+    tel_pub = loop.session.declare_publisher(keys.telemetry(loop.car))
+    bad_payloads = [
+        b"garbage",
+        b"{}",
+        b'{"frame_id": 1, "capture_time_ns": 1, "control_points": [[0, "NaN"], [1, 1]], "order": 1, '
+        b'"horizon_s": 1, "model_id": "x"}',
+        b'{"frame_id": 1, "capture_time_ns": 1, "control_points": [[0, 0], [1, 1], [2, 2]], "order": 1, '
+        b'"horizon_s": 1, "model_id": "x"}',
+    ]
+    for payload in bad_payloads:  # spaced out: the controller's handlers are latest-only
+        pred_pub.put(payload)
+        time.sleep(0.03)
+    for payload in (b'{"receive_time_ns": 1, "session_time": 1, "speed": NaN}', b"\x00\x01"):
+        tel_pub.put(payload)
+        time.sleep(0.03)
+    # an absurd but valid prediction: huge control points overflow the math
+    for k in range(5):
+        huge = Prediction(
+            car_id=loop.car,
+            frame_id=100 + k,
+            capture_time_ns=time.monotonic_ns(),
+            control_points=[(0.0, 0.0), (1e300, 1e300), (-1e300, 1e300), (1e300, -1e300)],
+            order=3,
+            horizon_s=1e-300,
+            model_id="t",
+        )
+        pred_pub.put(huge.to_bytes())
+        time.sleep(0.02)
+    time.sleep(0.3)
+    assert p.poll() is None, "the controller died"
+    t = time.monotonic_ns()
+    time.sleep(0.3)
+    assert len(loop.since(t)) >= 10  # still commanding (safe)
+    assert all(c.safe for _, c in loop.since(t))
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=10)
+    assert p.returncode == 0, err
+    assert "Traceback" not in err
+    last = out.strip().splitlines()[-1]
+    counts = {m.group(2): int(m.group(1)) for m in re.finditer(r"(\d+) (malformed|unfollowable)", last)}
+    assert counts["malformed"] == 6 and counts["unfollowable"] >= 5, last
