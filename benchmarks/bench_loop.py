@@ -61,7 +61,6 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
         AppliedProbe,
         LiveStats,
         Role,
-        _alive,
         _subscribe,
         free_tcp_port,
         free_udp_port,
@@ -127,20 +126,11 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
     subs = _subscribe(router, car, stats, probe)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     try:
-        for n in ("sim", "server", "agent", "controller"):
+        roles["server"].start(env)  # alone first: it times its inference paths at start-up
+        wait_roles(router, roles, {"server": server_name})
+        for n in ("sim", "agent", "controller"):
             roles[n].start(env)
-        need = {"server": server_name, "agent": car, "controller": car}
-        deadline = time.monotonic() + 240
-        while need and time.monotonic() < deadline:
-            for n, r in roles.items():
-                if not r.alive():
-                    raise RuntimeError(f"{n} exited:\n{r.tail(30)}")
-            for role, ident in list(need.items()):
-                if _alive(router, role, ident):
-                    del need[role]
-            time.sleep(0.2)
-        if need:
-            raise RuntimeError(f"not ready: {sorted(need)}")
+        wait_roles(router, roles, {"agent": car, "controller": car})
         time.sleep(warm_s)
         with stats.lock:
             stats.loop_ms.clear()
@@ -176,6 +166,22 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
         probe.close()
         router.close()
         remove_shm(inst)
+
+
+def wait_roles(router, roles: dict, need: dict[str, str], timeout_s: float = 240.0) -> None:
+    from launcher.demo import _alive
+
+    deadline = time.monotonic() + timeout_s
+    while need and time.monotonic() < deadline:
+        for n, r in roles.items():
+            if r.proc is not None and not r.alive():
+                raise RuntimeError(f"{n} exited:\n{r.tail(30)}")
+        for role, ident in list(need.items()):
+            if _alive(router, role, ident):
+                del need[role]
+        time.sleep(0.2)
+    if need:
+        raise RuntimeError(f"not ready: {sorted(need)}")
 
 
 def pct(a: np.ndarray, q: float) -> float:
@@ -220,6 +226,7 @@ def main() -> int:
                 f"  capture → command sent     p50 {pct(s, 50):6.2f} ms  p99 {pct(s, 99):6.2f} ms; server model "
                 f"p50 {pct(r['model'], 50):.2f} ms; loop rate {r['rate']:.1f} Hz; " + "; ".join(verdict)
             )
+            print("  stage p50 (ms): " + ", ".join(f"{k[:-3]} {v:.2f}" for k, v in r["breakdown"].items()))
         if not args.skip_cars:
             import zenoh
             from bench_server import free_port, run_cars, start_server, wait_ready

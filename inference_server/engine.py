@@ -60,6 +60,7 @@ class _Path:
     encode: Callable[[torch.Tensor], torch.Tensor]
     head: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
     cleanup: list = field(default_factory=list)
+    set_threads: Callable[[int], None] = torch.set_num_threads
 
 
 class _EncodeWrap(nn.Module):
@@ -101,6 +102,11 @@ class Engine:
         self._paths: dict[str, _Path] = {"eager": self._eager()}
         self.path = self._paths["eager"]
         self.feature_dim = int(self.encode(self.dummy_frames(1)).shape[-1])
+        # auto threads: on a host shared with other busy processes (the demo's simulator and agent, other
+        # users) 2+ intra-op threads can be far slower than one (a descheduled thread stalls every barrier)
+        self._thread_options = [self.threads] + (
+            [1] if threads == 0 and self.device.type == "cpu" and self.threads > 1 else []
+        )
         self._select(accel)
 
     # ----------------------------------------------------------------- paths
@@ -164,25 +170,33 @@ class Engine:
                 dynamic_axes={"features": {0: "b"}, "frames": {0: "b"}, "out": {0: "b"}},
                 dynamo=False,
             )
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = self.threads
-        opts.inter_op_num_threads = 1
-        # spinning workers would keep a core busy between frames on a 2-core host
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        providers = ["CPUExecutionProvider"]
-        enc_s = ort.InferenceSession(str(enc_path), opts, providers=providers)
-        head_s = ort.InferenceSession(str(head_path), opts, providers=providers)
+        sessions: dict[int, tuple] = {}
+        current: list = []
 
-        head_inputs = {i.name for i in head_s.get_inputs()}  # the exporter drops unused inputs (no 3D conv)
+        def set_threads(k: int) -> None:
+            if k not in sessions:
+                opts = ort.SessionOptions()
+                opts.intra_op_num_threads = k
+                opts.inter_op_num_threads = 1
+                # spinning workers would keep a core busy between frames on a 2-core host
+                opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+                providers = ["CPUExecutionProvider"]
+                enc_s = ort.InferenceSession(str(enc_path), opts, providers=providers)
+                head_s = ort.InferenceSession(str(head_path), opts, providers=providers)
+                # the exporter drops unused inputs (no 3D conv: the head never reads the frames)
+                sessions[k] = (enc_s, head_s, {i.name for i in head_s.get_inputs()})
+            current[:] = sessions[k]
+
+        set_threads(self.threads)
 
         def encode(t: torch.Tensor) -> torch.Tensor:
-            return torch.from_numpy(enc_s.run(None, {"frames": t.numpy()})[0])
+            return torch.from_numpy(current[0].run(None, {"frames": t.numpy()})[0])
 
         def head(ft: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
             feed = {"features": ft.float().numpy(), "frames": w.numpy()}
-            return torch.from_numpy(head_s.run(None, {k: v for k, v in feed.items() if k in head_inputs})[0])
+            return torch.from_numpy(current[1].run(None, {k: v for k, v in feed.items() if k in current[2]})[0])
 
-        return _Path("onnx", encode, head, cleanup=[tmp])
+        return _Path("onnx", encode, head, cleanup=[tmp], set_threads=set_threads)
 
     def _candidates(self, accel: str) -> list[str]:
         if accel != "auto":
@@ -227,31 +241,43 @@ class Engine:
             from protocol.errors import UsageError
 
             raise UsageError(f"--accel {accel} is not usable for this model: {self.rejected.get(accel)}")
-        self.path_timings_ms = self._time_paths(ok) if len(ok) > 1 else dict.fromkeys(ok, float("nan"))
-        best = min(ok, key=lambda n: self.path_timings_ms[n]) if len(ok) > 1 else next(iter(ok), "eager")
+        combos = {(n, k): p for n, p in ok.items() for k in self._thread_options}
+        timings = self._time_paths(combos) if len(combos) > 1 else dict.fromkeys(combos, float("nan"))
+        best, k = min(timings, key=timings.get) if len(combos) > 1 else next(iter(combos), ("eager", self.threads))
+        self.path_timings_ms = {f"{n}@{t}" if len(self._thread_options) > 1 else n: v for (n, t), v in timings.items()}
         self._paths.update(ok)
         self.path = self._paths[best]
+        self.path.set_threads(k)
+        if self.device.type == "cpu":
+            torch.set_num_threads(k)
+            self.threads = k
         for name, p in list(self._paths.items()):
             if p is not self.path and name != "eager":
                 for c in p.cleanup:
                     c.cleanup()
                 del self._paths[name]
 
-    def _time_paths(self, paths: dict[str, _Path], rounds: int = 9) -> dict[str, float]:
+    def _time_paths(self, paths: dict, rounds: int = 9) -> dict:
         """Median time of one serving step (encode one frame + head) per path, measured round-robin so a
         load spike from other processes hits every candidate alike."""
         one = self.dummy_frames(1)
         win = self.dummy_frames(self.context).view(1, self.context, 3, *self.shape[:2])
-        times: dict[str, list[float]] = {n: [] for n in paths}
+        times: dict = {n: [] for n in paths}
         with torch.inference_mode():
             feats = {n: p.encode(win[0]).view(1, self.context, -1) for n, p in paths.items()}
+            live = dict(paths)
             for r in range(rounds + 2):
-                for n, p in paths.items():
+                for n, p in live.items():
+                    if isinstance(n, tuple):  # (path, threads)
+                        p.set_threads(n[1])
                     t0 = time.perf_counter()
                     p.encode(one)
                     self._sync(p.head(feats[n], win))
                     if r >= 2:
                         times[n].append(time.perf_counter() - t0)
+                if r == 4 and len(live) > 1:  # drop clear losers early: start-up time matters on a busy box
+                    best = min(float(np.median(times[n])) for n in live)
+                    live = {n: p for n, p in live.items() if float(np.median(times[n])) <= 2.0 * best}
         return {n: float(np.median(v) * 1e3) for n, v in times.items()}
 
     # ----------------------------------------------------------------- calls

@@ -452,10 +452,14 @@ def run(args: argparse.Namespace) -> int:
     outcome = "error"
     t_start = time.monotonic()
     try:
-        by_name["sim"].start(env)
-        for name in ("server", "controller", "agent"):
-            by_name[name].start(env)
-        outcome = _wait_ready(router, by_name, args, out, instance)
+        # the server first, alone: it times its inference paths at start-up, and should not do so while
+        # the other roles are importing and starting
+        by_name["server"].start(env)
+        outcome = _wait_ready(router, by_name, args, out, instance, ("server",), t_start)
+        if outcome == "ready":
+            for name in ("sim", "controller", "agent"):
+                by_name[name].start(env)
+            outcome = _wait_ready(router, by_name, args, out, instance, ("agent", "controller"), t_start)
         if outcome == "ready":
             t_drive = time.monotonic()
             out.line(f"all roles ready after {t_drive - t_start:.1f} s — driving")
@@ -487,23 +491,33 @@ def run(args: argparse.Namespace) -> int:
     return 130 if interrupted else code
 
 
-def _wait_ready(router, by_name: dict[str, Role], args, out, instance: str, timeout_s: float = 240.0) -> str:
-    need = {
+def _wait_ready(
+    router,
+    by_name: dict[str, Role],
+    args,
+    out,
+    instance: str,
+    names: tuple[str, ...],
+    t0: float,
+    timeout_s: float = 240.0,
+) -> str:
+    idents = {
         "server": ("server", f"demo-{instance[:8]}"),
         "agent": ("agent", args.car),
         "controller": ("controller", args.car),
     }
+    need = {n: idents[n] for n in names}
     ready: set[str] = set()
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         for name, r in by_name.items():
-            if not r.alive():
+            if r.proc is not None and not r.alive():
                 out.line(f"[red]{name} exited during start-up (code {r.proc.returncode}):[/red]\n{r.tail()}")
                 return "error"
         for name, (role, ident) in need.items():
             if name not in ready and _alive(router, role, ident):
                 ready.add(name)
-                out.line(f"  {name} ready")
+                out.line(f"  {name} ready after {time.monotonic() - t0:.1f} s")
         if len(ready) == len(need):
             return "ready"
         time.sleep(0.2)
