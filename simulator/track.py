@@ -174,39 +174,56 @@ def min_curvature_line(
         t_new = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * t * t))
         y = x_new + ((t - 1.0) / t_new) * (x_new - x)
         x, t = x_new, t_new
-    alpha = periodic_interp(centre.s, centre.s[idx], x, centre.length)
-    alpha = np.clip(alpha, -w_right + margin, w_left - margin)
-    return ClosedCurve(centre.offset(alpha), ds=1.0, smoothing=0.0005)
+    from scipy.interpolate import CubicSpline
+
+    spline = CubicSpline(np.append(centre.s[idx], centre.length), np.append(x, x[0]), bc_type="periodic")
+    alpha = np.clip(spline(centre.s), -w_right + margin, w_left - margin)
+    return ClosedCurve(centre.offset(alpha), ds=1.0, smoothing=0.0)
 
 
-def keep_inside(
-    centre: ClosedCurve, line: ClosedCurve, w_left: np.ndarray, w_right: np.ndarray, margin: float
+def _smooth_loop(x: np.ndarray, half_window: int, passes: int = 2) -> np.ndarray:
+    """Moving average on a periodic signal (``passes`` box filters ≈ a smooth bell)."""
+    if half_window < 1:
+        return x
+    k = half_window
+    box = np.ones(2 * k + 1) / (2 * k + 1)
+    for _ in range(passes):
+        x = np.convolve(np.concatenate([x[-k:], x, x[:k]]), box, mode="valid")
+    return x
+
+
+def line_from_points(
+    centre: ClosedCurve,
+    points: np.ndarray,
+    w_left: np.ndarray,
+    w_right: np.ndarray,
+    margin: float,
+    smoothing: float = 0.0,
 ) -> tuple[ClosedCurve, float]:
-    """The given racing line pushed inside the limits less ``margin`` where it strays (kerb-riding
-    lines from the game), smoothed; returns it and the largest shift (m)."""
+    """A racing line from recorded points, pushed inside the limits less ``margin`` where it strays
+    (the game's lines ride the kerbs) and then lightly smoothed; returns the line and the largest
+    push (m)."""
+    line = ClosedCurve(points, smoothing=smoothing)
     _, lat, idx = centre.project(line.xy)
     hi = w_left[idx] - margin
     lo = -w_right[idx] + margin
-    clipped = np.clip(lat, np.minimum(lo, hi), np.maximum(lo, hi))
-    shift = clipped - lat
-    if not np.any(np.abs(shift) > 1e-6):
+    shift = np.clip(lat, np.minimum(lo, hi), np.maximum(lo, hi)) - lat
+    worst = float(np.abs(shift).max())
+    if worst <= 1e-6:
         return line, 0.0
-    # Spread each shift over ±40 m so the pushed line stays smooth (keeps the larger push).
-    k = max(1, round(40.0 / line.ds))
-    pos, neg = np.maximum(shift, 0.0), np.minimum(shift, 0.0)
-    kernel = np.hanning(2 * k + 1)
+    # Spread each push over ±40 m so the pushed line stays smooth, never pushing less than needed.
     from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
-    pos = maximum_filter1d(pos, size=k, mode="wrap")
-    neg = minimum_filter1d(neg, size=k, mode="wrap")
+    k = max(1, round(40.0 / line.ds))
+    kernel = np.hanning(2 * k + 1)
     kernel /= kernel.sum()
+    pos = maximum_filter1d(np.maximum(shift, 0.0), size=k, mode="wrap")
+    neg = minimum_filter1d(np.minimum(shift, 0.0), size=k, mode="wrap")
     pos = np.convolve(np.concatenate([pos[-k:], pos, pos[:k]]), kernel, mode="valid")
     neg = np.convolve(np.concatenate([neg[-k:], neg, neg[:k]]), kernel, mode="valid")
-    new_lat = lat + np.maximum(pos, np.maximum(shift, 0)) + np.minimum(neg, np.minimum(shift, 0))
-    pts = centre.xy[idx] + centre.normal[idx] * (new_lat + 0.0)[:, None]
-    # project() measured from the nearest centre sample; add back the along-track part.
-    pts += centre.tangent[idx] * np.einsum("ij,ij->i", line.xy - centre.xy[idx], centre.tangent[idx])[:, None]
-    return ClosedCurve(pts, ds=1.0, smoothing=0.002), float(np.abs(shift).max())
+    push = np.maximum(pos, np.maximum(shift, 0.0)) + np.minimum(neg, np.minimum(shift, 0.0))
+    pts = line.xy + centre.normal[idx] * push[:, None]
+    return ClosedCurve(pts, ds=1.0, smoothing=0.002), worst
 
 
 # ---------------------------------------------------------------------------------------- loaders
@@ -238,6 +255,22 @@ def read_trackfile(path: Path) -> np.ndarray:
     return np.asarray(rows)
 
 
+def clean_trackfile_rows(rows: np.ndarray) -> np.ndarray:
+    """Drop the recordings' glitches: rows whose ``dist`` does not increase (re-recorded stretches)
+    and single-point spikes (a turn of more than 60° between consecutive segments)."""
+    keep = rows[:, 0] > np.maximum.accumulate(np.concatenate([[-np.inf], rows[:-1, 0]]))
+    r = rows[keep]
+    for _ in range(5):
+        seg = np.diff(r[:, 1:3], axis=0)
+        length = np.hypot(*seg.T)
+        cosang = np.sum(seg[1:] * seg[:-1], axis=1) / np.maximum(length[1:] * length[:-1], 1e-9)
+        spikes = np.nonzero(cosang < 0.5)[0] + 1
+        if not len(spikes):
+            break
+        r = np.delete(r, spikes[::2], axis=0)
+    return r
+
+
 def _read_csv(path: Path, min_cols: int) -> np.ndarray:
     try:
         data = np.loadtxt(path, delimiter=",", comments="#", ndmin=2)
@@ -254,12 +287,31 @@ def _widths_from_limits(centre: ClosedCurve, limit: ClosedCurve) -> tuple[np.nda
     return periodic_interp(centre.s, s, lat, centre.length), float(np.mean(lat))
 
 
+def _match_along(a: ClosedCurve, b: ClosedCurve) -> np.ndarray:
+    """For each sample of limit ``a``, the arc length of the nearest point of limit ``b``, searched
+    forward from the previous match so it cannot jump across a hairpin to the wrong part of ``b``."""
+    n = len(b)
+    out = np.empty(len(a))
+    j = int(b.project(a.xy[:1])[2][0])
+    steps = np.arange(-4, 12)
+    for i, p in enumerate(a.xy):
+        win = (j + steps) % n
+        d = np.sum((b.xy[win] - p) ** 2, axis=1)
+        j = int(win[int(np.argmin(d))])
+        out[i] = b.s[j] + float((p - b.xy[j]) @ b.tangent[j])
+    # Never backwards along b (a wiggle in the matching would put a kink in the centre line).
+    unwrapped = out[0] + np.concatenate([[0.0], np.cumsum((np.diff(out) + b.length / 2) % b.length - b.length / 2)])
+    return np.mod(np.maximum.accumulate(unwrapped), b.length)
+
+
 def _from_limits(name: str, source: str, a: np.ndarray, b: np.ndarray, raceline: np.ndarray | None) -> Track:
-    ca = ClosedCurve(a[:, 1:3], ds=1.0, smoothing=0.05)
-    cb = ClosedCurve(b[:, 1:3], ds=1.0, smoothing=0.05)
-    _, _, j = cb.project(ca.xy)
-    mid = 0.5 * (ca.xy + cb.xy[j])
-    centre = ClosedCurve(mid[::2], ds=1.0, smoothing=0.5)
+    ca = ClosedCurve(a[:, 1:3], ds=1.0, smoothing=0.0)
+    cb = ClosedCurve(b[:, 1:3], ds=1.0, smoothing=0.0)
+    mid = 0.5 * (ca.xy + cb.point_at(_match_along(ca, cb)))  # halfway to the matching point of the other limit
+    # The centre line is only the reference the limits are measured from (the widths come from the
+    # limits themselves), so smooth it well: a kink would make its normals, hence the limits, jump.
+    mid = np.column_stack([_smooth_loop(mid[:, i], 5) for i in range(2)])
+    centre = ClosedCurve(mid, ds=1.0, smoothing=0.0)
     la, sa = _widths_from_limits(centre, ca)
     lb, _ = _widths_from_limits(centre, cb)
     left, right = (la, -lb) if sa > 0 else (lb, -la)
@@ -267,7 +319,7 @@ def _from_limits(name: str, source: str, a: np.ndarray, b: np.ndarray, raceline:
     hb = periodic_interp(centre.s, centre.project(b[:, 1:3])[0], b[:, 3], centre.length)
     w_left, w_right = np.maximum(left, 0.5), np.maximum(right, 0.5)
     if raceline is not None:
-        rl, shift = keep_inside(centre, ClosedCurve(raceline, ds=1.0, smoothing=0.05), w_left, w_right, RACELINE_MARGIN)
+        rl, shift = line_from_points(centre, raceline, w_left, w_right, RACELINE_MARGIN)
         rsrc = f"file (pushed inside by up to {shift:.2f} m)" if shift else "file"
     else:
         rl, rsrc = min_curvature_line(centre, w_left, w_right, RACELINE_MARGIN), "computed"
@@ -281,8 +333,9 @@ def load_trackfiles(prefix: str | Path) -> Track:
         if not p.is_file():
             raise UsageError(f"trackfile {p} not found (a trackfile prefix needs _innerlimit/_outerlimit.track)")
     rl_path = Path(prefix + "_racingline.track")
-    rl = read_trackfile(rl_path)[:, 1:3] if rl_path.is_file() else None
-    return _from_limits(Path(prefix).name, prefix, read_trackfile(inner), read_trackfile(outer), rl)
+    rl = clean_trackfile_rows(read_trackfile(rl_path))[:, 1:3] if rl_path.is_file() else None
+    a, b = (clean_trackfile_rows(read_trackfile(p)) for p in (inner, outer))
+    return _from_limits(Path(prefix).name, prefix, a, b, rl)
 
 
 def load_tumftm(path: str | Path, raceline: str | Path | None = None) -> Track:
@@ -290,7 +343,7 @@ def load_tumftm(path: str | Path, raceline: str | Path | None = None) -> Track:
     if not path.is_file():
         raise UsageError(f"TUMFTM track {path} not found")
     data = _read_csv(path, 4)
-    centre = ClosedCurve(data[:, :2], ds=1.0, smoothing=0.01)
+    centre = ClosedCurve(data[:, :2], ds=1.0, smoothing=0.0)  # the widths are relative to these very points
     s_in = centre.project(data[:, :2])[0]
     w_right = periodic_interp(centre.s, s_in, data[:, 2], centre.length)
     w_left = periodic_interp(centre.s, s_in, data[:, 3], centre.length)
@@ -298,8 +351,7 @@ def load_tumftm(path: str | Path, raceline: str | Path | None = None) -> Track:
         guess = path.with_name(path.name.replace("_track.csv", "_raceline.csv"))
         raceline = guess if guess != path and guess.is_file() else None
     if raceline is not None:
-        line = ClosedCurve(_read_csv(Path(raceline), 2)[:, :2], ds=1.0, smoothing=0.01)
-        rl, shift = keep_inside(centre, line, w_left, w_right, RACELINE_MARGIN)
+        rl, shift = line_from_points(centre, _read_csv(Path(raceline), 2)[:, :2], w_left, w_right, RACELINE_MARGIN)
         rsrc = f"file (pushed inside by up to {shift:.2f} m)" if shift else "file"
     else:
         rl, rsrc = min_curvature_line(centre, w_left, w_right, RACELINE_MARGIN), "computed"

@@ -1,0 +1,204 @@
+"""Track loading (built-in, TUMFTM, the game's trackfiles) and geometry."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sim_data import CAPTURES, F1_TRACKS, TUMFTM, need
+
+from protocol.errors import UsageError
+from simulator.geometry import ClosedCurve
+from simulator.track import RACELINE_MARGIN, load_track, load_trackfiles, load_tumftm, read_trackfile
+
+R = 200.0
+
+
+def _circle(n: int = 400, r: float = R, clockwise: bool = True) -> np.ndarray:
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    # In the game's (x, z) plane seen from above, z points down the page: increasing angle in
+    # (x, z) coordinates is clockwise seen from above, i.e. a right-hand circuit.
+    a = a if clockwise else -a
+    return np.column_stack([r * np.cos(a), r * np.sin(a)])
+
+
+def test_builtin_circuit_is_a_closed_smooth_racing_circuit():
+    tr = load_track("builtin")
+    assert 3000 < tr.length < 5000
+    assert np.allclose(tr.w_left + tr.w_right, 13.0)
+    c = tr.centre
+    # closed: the last sample is one step from the first
+    assert np.hypot(*(c.xy[-1] - c.xy[0])) == pytest.approx(c.ds, rel=0.05)
+    radii = 1 / np.maximum(np.abs(c.curvature), 1e-9)
+    assert radii.min() < 60, "needs slow corners"
+    assert np.mean(radii > 500) > 0.25, "needs straights"
+    # the computed racing line keeps the whole car inside the limits
+    assert tr.raceline_source == "computed"
+    assert tr.distance_outside(tr.raceline.xy, margin=RACELINE_MARGIN - 0.1).max() == 0.0
+    # and it really is less curved than the centre line
+    assert np.sum(tr.raceline.curvature**2) * tr.raceline.ds < 0.95 * np.sum(c.curvature**2) * c.ds
+    assert load_track("default") is tr
+
+
+def test_circle_geometry():
+    c = ClosedCurve(_circle(), ds=1.0)
+    assert c.length == pytest.approx(2 * math.pi * R, rel=1e-4)
+    # a clockwise circle (seen from above) turns right everywhere: negative curvature
+    assert np.allclose(c.curvature, -1 / R, rtol=2e-3)
+    # the left normal of a right-hand circle points outward
+    assert np.allclose(np.einsum("ij,ij->i", c.normal, c.xy / R), 1.0, atol=1e-3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.01, 2 * math.pi - 0.01), st.floats(-20.0, 20.0))
+def test_projection_on_a_circle(angle: float, offset: float):
+    c = _CIRCLE
+    p = np.array([[(R + offset) * math.cos(angle), (R + offset) * math.sin(angle)]])
+    s, lat, _ = c.project(p)
+    assert s[0] == pytest.approx(R * angle, abs=0.05)
+    assert lat[0] == pytest.approx(offset, abs=0.01)  # + = left of the driving direction = outward
+
+
+_CIRCLE = ClosedCurve(_circle(), ds=1.0)
+
+
+def test_tumftm_csv_roundtrip(tmp_path):
+    pts = _circle(300)
+    rows = np.column_stack([pts, np.full(300, 5.0), np.full(300, 7.0)])  # right 5, left 7
+    path = tmp_path / "Ring_track.csv"
+    np.savetxt(path, rows, delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m", fmt="%.4f")
+    tr = load_tumftm(path)
+    assert tr.name == "Ring"
+    assert np.allclose(tr.w_left, 7.0, atol=0.01) and np.allclose(tr.w_right, 5.0, atol=0.01)
+    # a point 6.5 m left (outward) is inside, 7.5 m is 0.5 m out, 5.5 m right is 0.5 m out
+    probe = np.array([[R + 6.5, 0.0], [R + 7.5, 0.0], [R - 5.5, 0.0]])
+    assert np.allclose(tr.distance_outside(probe), [0.0, 0.5, 0.5], atol=0.02)
+    assert np.allclose(tr.distance_outside(probe, margin=1.0), [0.5, 1.5, 1.5], atol=0.02)
+    assert tr.raceline_source == "computed"
+    # the raceline file beside it is picked up
+    rl = _circle(300, R + 1.0)
+    np.savetxt(tmp_path / "Ring_raceline.csv", rl, delimiter=",", header="x_m,y_m", fmt="%.4f")
+    tr2 = load_tumftm(path)
+    assert tr2.raceline_source == "file"
+    assert np.allclose(tr2.raceline_distance(rl[::10]), 0.0, atol=0.05)
+    assert tr2.distance_outside(tr2.raceline.xy, margin=RACELINE_MARGIN - 0.1).max() == 0.0
+
+
+def _write_trackfile(path, xz, height=0.0, comments=()):
+    lines = [
+        '"Trackfile for a test,"2017-09-03 03:00:46",0.000,0,1,"v3"',
+        '"dist","pos_z","pos_x","pos_y","drs","sector"',
+    ]
+    d = 0.0
+    for i, (x, z) in enumerate(xz):
+        if i in comments:
+            lines.append(f"#{d:.3f},{x + 500:.5f},{z:.5f},{height:.5f},0,0")  # junk that must be ignored
+        lines.append(f"{d:.3f},{x:.5f},{z:.5f},{height:.5f},1,0")  # pos_z column = world x, pos_x = world z
+        d += 1.0
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_trackfile_columns_and_comments(tmp_path):
+    prefix = tmp_path / "Test"
+    inner = _circle(500, R - 6.0)
+    outer = _circle(500, R + 6.0)
+    _write_trackfile(tmp_path / "Test_innerlimit.track", inner, 3.0, comments=(10, 11, 200))
+    _write_trackfile(tmp_path / "Test_outerlimit.track", outer, 3.0)
+    rows = read_trackfile(tmp_path / "Test_innerlimit.track")
+    assert rows.shape == (500, 4)
+    assert np.allclose(rows[:, 1:3], inner, atol=1e-4)  # (world x, world z) from (pos_z, pos_x)
+    tr = load_trackfiles(prefix)
+    assert tr.length == pytest.approx(2 * math.pi * R, rel=2e-3)
+    # the limits rebuilt from the centre line and widths lie on the recorded limits
+    assert np.allclose(tr.w_left + tr.w_right, 12.0, atol=0.05)
+    inner_r = np.hypot(*tr.right_limit.T)  # a right-hand circuit: the inner limit is on the right
+    outer_r = np.hypot(*tr.left_limit.T)
+    assert np.allclose(inner_r, R - 6.0, atol=0.05) and np.allclose(outer_r, R + 6.0, atol=0.05)
+    assert np.allclose(tr.height, 3.0)
+    assert load_track(str(prefix)).length == pytest.approx(tr.length)
+    assert load_track(str(tmp_path / "Test_outerlimit.track")).length == pytest.approx(tr.length)
+
+
+def test_unknown_and_missing_specs_are_usage_errors(tmp_path):
+    with pytest.raises(UsageError, match="unknown track"):
+        load_track("no-such-track")
+    with pytest.raises(UsageError, match="not found"):
+        load_track(str(tmp_path / "missing.csv"))
+    bad = tmp_path / "bad.csv"
+    bad.write_text("hello,world\n")
+    with pytest.raises(UsageError):
+        load_track(str(bad))
+    (tmp_path / "X_innerlimit.track").write_text("x\n")
+    with pytest.raises(UsageError):
+        load_track(str(tmp_path / "X"))
+
+
+def test_australia_trackfiles(australia_prefix):
+    tr = load_track(australia_prefix)
+    assert 5200 < tr.length < 5400  # Albert Park is 5.3 km
+    w = tr.w_left + tr.w_right
+    assert 9 < np.median(w) < 15
+    # clockwise circuit: the turning adds up to one right-hand turn
+    assert np.sum(tr.centre.curvature) * tr.centre.ds / (2 * math.pi) == pytest.approx(-1.0, abs=0.01)
+    assert tr.raceline_source.startswith("file")
+    # the game's recorded starting pose (x, y, z in the world frame) lies on the track near the line
+    pose = json.loads((F1_TRACKS / "Australia_startingpose.json").read_text())["position"]
+    xz = np.array([[pose["x"], pose["z"]]])
+    assert tr.distance_outside(xz)[0] == 0.0
+    s = tr.progress(xz)[0]
+    assert min(s, tr.length - s) < 30.0
+    assert tr.height_at(s) == pytest.approx(pose["y"], abs=1.0)
+
+
+def test_tumftm_melbourne():
+    need(TUMFTM / "Melbourne_track.csv")
+    tr = load_track(str(TUMFTM / "Melbourne_track.csv"))
+    assert 5200 < tr.length < 5400
+    assert tr.raceline_source.startswith("file")
+    assert tr.distance_outside(tr.raceline.xy).max() == 0.0
+
+
+def test_trackfile_column_mapping_against_the_f1_25_catalunya_capture(spain_prefix):
+    """The player car's world_position_x/z of a real F1 25 session at Catalunya lie on the Spain
+    trackfiles' track with (pos_z → x, pos_x → z), and not with the labels taken at face value."""
+    from protocol import f1
+
+    cap = need(CAPTURES / "f1-25-catalunya.pcap")
+    tr = load_track(spain_prefix)
+    rows = []
+    for _, payload in f1.read_capture(cap):
+        p = f1.decode(payload)
+        if isinstance(p, f1.Rejection) or p.packet_id != f1.PacketId.MOTION or p.player_car_index >= 22:
+            continue
+        i, k = p.player_car_index, "car_motion_data"
+        rows.append(
+            [
+                p[k, i, n]
+                for n in (
+                    "world_position_x",
+                    "world_position_z",
+                    "world_velocity_x",
+                    "world_velocity_z",
+                    "world_right_dir_x",
+                    "world_right_dir_z",
+                )
+            ]
+        )
+    a = np.asarray(rows, dtype=float)
+    moving = np.hypot(a[:, 2], a[:, 3]) > 20.0
+    assert moving.sum() > 200
+    xz, vel, right = a[moving, 0:2], a[moving, 2:4], a[moving, 4:6] / 32767.0
+    inside = np.mean(tr.distance_outside(xz) == 0.0)
+    inside_swapped = np.mean(tr.distance_outside(xz[:, ::-1]) == 0.0)
+    # (the F1 25 layout differs from the 2017 trackfiles in places — turn 10 was reprofiled)
+    assert inside > 0.6
+    assert inside_swapped < 0.1
+    _, _, idx = tr.centre.project(xz)
+    # the car drives in the direction of increasing lap distance ...
+    assert np.mean(np.einsum("ij,ij->i", vel, tr.centre.tangent[idx]) > 0) > 0.98
+    # ... and the game's right vector is opposite to our left normal (the handedness of the frame)
+    assert np.mean(np.einsum("ij,ij->i", right, tr.centre.normal[idx])) < -0.9
