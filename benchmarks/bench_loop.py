@@ -75,6 +75,7 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
     router = zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="router", listen=[ep]).to_json5()))
     car = "bench"
     server_name = f"bench-{inst[:6]}"
+    direct = ["--listen", "tcp/127.0.0.1:0"]  # as in the demo: direct peer links, the router only for discovery
     argv = {
         "sim": [
             "sim",
@@ -100,6 +101,7 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
             server_name,
             "--connect",
             ep,
+            *direct,
             "--status-interval",
             "0",
             *(["--accel", accel] if accel else []),
@@ -116,8 +118,9 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
             f"sim:{inst}",
             "--connect",
             ep,
+            *direct,
         ],
-        "controller": ["controller", "--car", car, "--connect", ep],
+        "controller": ["controller", "--car", car, "--connect", ep, *direct],
     }
     roles = {n: Role(n, a, log_dir / f"{name}-{n}.log") for n, a in argv.items()}
     stats = LiveStats()

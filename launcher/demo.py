@@ -59,6 +59,12 @@ def register(subparsers) -> None:
         help="the simulator advances only on new commands (deterministic, as fast as the loop allows)",
     )
     p.add_argument("--metrics-json", type=Path, default=None, help="write the simulator's closed-loop metrics here")
+    p.add_argument(
+        "--report-json",
+        type=Path,
+        default=None,
+        help="write the demo's report (outcome, distance, commands, latency percentiles, simulator metrics) here",
+    )
     p.add_argument("--car", default="0", help="car id (default 0)")
     p.add_argument(
         "--screen-size",
@@ -357,7 +363,9 @@ def describe_checkpoint(path: Path) -> str:
 
 
 def build_roles(args, endpoint: str, instance: str, udp_port: int, log_dir: Path, metrics_json: Path) -> list[Role]:
-    connect = ["--connect", endpoint]
+    # every role also listens on a free loopback port: the router's gossip then links the roles directly
+    # (one hop agent → server → controller → agent, no detour through the router process)
+    connect = ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]
     sim = [
         "sim",
         "--track",
@@ -623,6 +631,23 @@ def _report(outcome, stats: LiveStats, by_name, metrics_json: Path, args, wall_s
     if leftovers:
         lines.append(f"removed leftover shared memory: {', '.join(leftovers)}")
     out.line("[bold]report[/bold]\n  " + "\n  ".join(lines))
+    if args.report_json:
+        report = {
+            "outcome": outcome,
+            "wall_s": wall_s,
+            "checkpoint": str(args.checkpoint),
+            "distance_m": stats.distance_m,
+            "max_speed_mps": stats.max_speed,
+            "boundary_failures_live": stats.boundary_failures,
+            "commands": stats.n_commands,
+            "safe_commands": stats.n_safe,
+            "frames_measured": len(loop),
+            "capture_to_command_sent_ms": {"p50": percentile(loop, 50), "p99": percentile(loop, 99)},
+            "capture_to_command_applied_ms": {"p50": percentile(applied, 50), "p99": percentile(applied, 99)},
+            "simulator_metrics": metrics,
+        }
+        args.report_json.parent.mkdir(parents=True, exist_ok=True)
+        args.report_json.write_text(json.dumps(report, indent=2, default=str))
     if outcome in ("error", "sim_failed"):
         for name, r in by_name.items():
             if r.proc is not None and r.proc.returncode not in (0, None, -2, 130):

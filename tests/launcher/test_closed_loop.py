@@ -1,0 +1,69 @@
+"""THE closed-loop test: real processes on loopback — simulator (joystick driver, lockstep), agent,
+server (the shipped checkpoint) and controller, started by `deepracing demo` — and the controller
+drives the simulated car from the server's predictions through the agent's joystick backend for a
+lap-length segment of the built-in circuit."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from inference_server.config import CHECKPOINT_DIR
+
+
+def _shipped() -> Path | None:
+    from inference_server.config import default_checkpoint
+    from protocol.errors import UsageError
+
+    try:
+        return default_checkpoint()
+    except UsageError:
+        return None
+
+
+@pytest.mark.timeout(600)
+def test_controller_drives_a_lap_length_from_the_servers_predictions(tmp_path):
+    ckpt = _shipped()
+    if ckpt is None:
+        pytest.skip(f"no trained checkpoint shipped in {CHECKPOINT_DIR} yet: the closed loop needs a model that drives")
+    from simulator.track import load_track
+
+    lap_m = load_track("builtin").length
+    report, metrics = tmp_path / "report.json", tmp_path / "metrics.json"
+    cmd = [
+        sys.executable,
+        "-m",
+        "launcher.main",
+        "demo",
+        "--lockstep",
+        "--laps",
+        "1",
+        "--plain",
+        "--checkpoint",
+        str(ckpt),
+        "--metrics-json",
+        str(metrics),
+        "--report-json",
+        str(report),
+        "--log-dir",
+        str(tmp_path / "logs"),
+        "--duration",
+        "420",
+        "--extra",
+        "sim:--steps-per-command=2",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=560)
+    print(proc.stdout[-3000:])
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+    r = json.loads(report.read_text())
+    sim = r["simulator_metrics"] or {}
+    # driven by predictions: most commands are not fail-safe ones, and each measured frame has a latency
+    assert r["commands"] > 300 and r["safe_commands"] < 0.2 * r["commands"], r
+    assert r["frames_measured"] > 300
+    # a lap-length segment: the simulator completed the lap, or the car covered a lap's distance
+    assert sim.get("laps_completed", 0) >= 1 or r["distance_m"] >= lap_m, (sim, r["distance_m"], lap_m)
+    assert r["capture_to_command_applied_ms"]["p50"] > 0
