@@ -11,13 +11,16 @@ built once). Target: ≥ 20× faster than the per-sample loop for 1024 trajector
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
 
-import numpy as np
-
-from protocol import bezier
+# One BLAS/torch thread on both sides unless the environment says otherwise: the batched fit is a
+# single small GEMM that a loaded machine's thread contention only makes noisy, and the loops solve
+# small matrices one at a time anyway. numpy and torch are imported in main(), after this.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 
 def timed(fn, repeats: int, min_time: float = 0.2) -> tuple[float, float]:
@@ -45,8 +48,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--target", type=float, default=20.0)
     ap.add_argument("--check", action="store_true", help="exit 1 if the ratio to either loop is below --target")
     a = ap.parse_args(argv)
+    import numpy as np
     import torch
 
+    from protocol import bezier
+
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
     rng = np.random.default_rng(0)
     B, N, n = a.batch, a.points, a.order
     # realistic trajectories: forward-moving curves plus noise, in metres
@@ -85,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"Bézier least-squares fit: {B} trajectories × {N} points × 2, degree {n} (float64); "
-        f"numpy {np.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads)"
+        f"numpy {np.__version__}, torch {torch.__version__}; BLAS threads {os.environ['OPENBLAS_NUM_THREADS']}, "
+        f"torch threads {torch.get_num_threads()}"
     )
     rows = [
         ("protocol.bezier.fit (batched, cached SVD pinv, 1 GEMM)", batched),

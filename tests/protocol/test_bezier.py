@@ -295,7 +295,9 @@ def test_derivative_matrix_agrees_with_derivative(P, order):
         bz.derivative_matrix(t, n, order) @ P, bz.derivative(P, t, order), atol=1e-9 * (1 + np.abs(P).max())
     )
     np.testing.assert_allclose(
-        bz.difference_matrix(n, order) @ P, bz.derivative_control_points(P, order), atol=1e-12 * (1 + np.abs(P).max())
+        bz.difference_matrix(n, order) @ P,
+        bz.derivative_control_points(P, order),
+        atol=1e-15 * math.perm(n, min(order, n)) * 2**order * (1 + np.abs(P).max()),  # round-off of Σ|c_i| p_i
     )
 
 
@@ -306,3 +308,18 @@ def test_fit_matrices_reconstruct_the_pinned_fit():
     M, c = bz.fit_matrices(np.linspace(0, 1, 30), 5)
     assert c is None
     np.testing.assert_allclose(M @ L, bz.fit(L, 5), atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(curves(max_degree=6), st.integers(0, 20), st.integers(0, 2**31 - 1))
+def test_pinned_fit_with_per_sample_t(P, extra, seed):
+    rng = np.random.default_rng(seed)
+    n = bz.degree(P)
+    num = n + 1 + extra
+    t = (np.arange(num) + rng.uniform(0.2, 0.8, size=(*P.shape[:-2], num))) / num
+    t[..., 0] = 0.0  # the first sample is the curve's start, so pinning it to P0 is exact
+    L = bz.evaluate(P, t)
+    np.testing.assert_allclose(bz.fit(L, n, t=t, pin_first=True), P, atol=1e-6 * (1 + np.abs(P).max()))
+    p0 = rng.normal(size=(*P.shape[:-2], P.shape[-1]))
+    got = bz.fit(L + rng.normal(size=L.shape), n, t=t, pin_first=True, first_point=p0)
+    np.testing.assert_array_equal(got[..., 0, :], p0)
