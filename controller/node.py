@@ -142,7 +142,17 @@ class ControllerNode:
                 sample = handler.recv()
             except Exception:
                 return
-            fn(sample.payload.to_bytes())
+            try:
+                fn(sample.payload.to_bytes())
+            except Exception:  # a bug must not silently end the subscription (the loop would only see staleness)
+                log.exception("handling a message failed")
+
+    def _bad(self, what: str, exc: Exception) -> None:
+        """Count a malformed message; log the first few and then every 100th, not 60 lines a second."""
+        self.stats.bad_messages += 1
+        n = self.stats.bad_messages
+        if n <= 3 or n % 100 == 0:
+            log.warning("ignoring malformed %s (%d so far): %s", what, n, str(exc).splitlines()[0])
 
     def _on_prediction(self, payload: bytes) -> None:
         now = time.monotonic_ns()
@@ -150,8 +160,7 @@ class ControllerNode:
             msg = Prediction.from_bytes(payload)
             pts = np.asarray(msg.control_points, dtype=np.float64)
         except ValueError as exc:
-            self.stats.bad_messages += 1
-            log.warning("ignoring a malformed prediction: %s", str(exc).splitlines()[0])
+            self._bad("prediction", exc)
             return
         with self._lock:
             self._pred = _PredictionIn(msg, pts, now)
@@ -166,8 +175,7 @@ class ControllerNode:
             if not all(math.isfinite(v) for v in (msg.speed, msg.session_time, msg.forward.x, msg.forward.z)):
                 raise ValueError("non-finite speed, time or heading")
         except ValueError as exc:
-            self.stats.bad_messages += 1
-            log.warning("ignoring malformed telemetry: %s", str(exc).splitlines()[0])
+            self._bad("telemetry", exc)
             return
         with self._lock:
             self.yaw.update(msg)
