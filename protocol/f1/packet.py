@@ -1,9 +1,12 @@
 """Streaming decode/encode of single F1 UDP datagrams: ``decode`` never raises.
 
-``decode`` reads the format and packet id from the header, checks the size against the layout
-and returns a :class:`Packet` that wraps the buffer without copying. The numpy structured view
-(``Packet.data``) is made on first use; the header fields and any scalar leaf (``packet[...]``)
-are read straight from the buffer with precompiled ``struct`` unpackers at the dtype's offsets.
+``decode`` finds the layout with one walk down a precomputed table indexed by the header's
+first bytes (format low/high byte, then the packet id at its format-dependent offset) and the
+datagram's size, and returns a :class:`Packet` that wraps the buffer without copying: decode
+itself makes no numpy object and unpacks nothing. The numpy views (``Packet.data``,
+``Packet.header``) are made on first use; header fields and scalar leaves (``packet[...]``) are
+read straight from the buffer by a ``struct.Struct`` compiled per (layout, field) with the
+field's offset as leading pad bytes, so a read is one dict lookup and one ``unpack_from``.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from protocol.f1.convert import converter
 from protocol.f1.spec import FORMATS, PacketId
 
 Buffer = bytes | bytearray | memoryview
+Reader = Callable[[Buffer], tuple]
 
 
 class RejectionKind(StrEnum):
@@ -53,23 +57,25 @@ _STRUCT_CODES = {"u1": "B", "i1": "b", "u2": "H", "i2": "h", "u4": "I", "i4": "i
 _STRUCT_CODES.update({"f4": "f", "f8": "d", "b1": "?"})
 
 
-def _leaf_struct(dt: np.dtype) -> struct.Struct | None:
-    if dt.kind == "S":
-        return struct.Struct(f"<{dt.itemsize}s")
+def _leaf_reader(dt: np.dtype, offset: int) -> Reader | None:
+    """``reader(buffer) -> (value,)`` for a scalar leaf at ``offset``; None for other dtypes.
+
+    The offset is compiled into the format as pad bytes (``"<14xf"``), so the call takes the
+    buffer alone: no offset argument to pass, no closure, no keyword partial.
+    """
+    pad = f"{offset}x" if offset else ""
+    if dt.kind == "S":  # like numpy's 'S' fields: the bytes without their trailing NULs
+        unpack = struct.Struct(f"<{pad}{dt.itemsize}s").unpack_from
+        return lambda buf: (unpack(buf)[0].rstrip(b"\0"),)
     code = _STRUCT_CODES.get(f"{dt.kind}{dt.itemsize}")
-    return struct.Struct("<" + code) if code else None
-
-
-def _chars_reader(unpack: Callable[..., tuple]) -> Callable[[Buffer, int], tuple]:
-    """Like numpy's 'S' fields: the bytes without their trailing NULs."""
-    return lambda buf, offset: (unpack(buf, offset)[0].rstrip(b"\0"),)
+    return struct.Struct(f"<{pad}{code}").unpack_from if code else None
 
 
 class Layout:
     """One (packet format, packet id) layout: its dtype plus precomputed offsets for fast reads."""
 
     __slots__ = (
-        "_accessors",
+        "_containers",
         "cls",
         "dtype",
         "header_dtype",
@@ -80,6 +86,7 @@ class Layout:
         "off_session_uid",
         "packet_format",
         "packet_id",
+        "readers",
         "size",
         "to_python",
     )
@@ -92,24 +99,29 @@ class Layout:
         self.size = dtype.itemsize
         self.header_dtype = dtype.fields["header"][0]
         self.to_python = converter(dtype)
-        self._accessors: dict[Any, tuple[Callable[[Buffer, int], tuple], int] | None] = {}
+        # key → reader for scalar leaves, filled on first use; the Packet class reads it directly
+        self.readers: dict[Any, Reader] = {}
+        self._containers: set[Any] = set()  # keys naming a struct or an array (read through numpy)
         hf = self.header_dtype.fields
         self.off_session_uid = hf["session_uid"][1]
         self.off_session_time = hf["session_time"][1]
         self.off_frame = hf["frame_identifier"][1]
         self.off_player = hf["player_car_index"][1]
 
-    def accessor(self, key: Any) -> tuple[Callable[[Buffer, int], tuple], int] | None:
-        """(unpack_from, offset) for a scalar leaf named by ``key``; None if not a scalar leaf."""
-        try:
-            return self._accessors[key]
-        except KeyError:
-            pass
+    def reader(self, key: Any) -> Reader | None:
+        """The cached reader of the scalar leaf named by ``key``; None if ``key`` names a container.
+
+        ``key`` is a field name (header names work unqualified) or a tuple path such as
+        ``("car_motion_data", 3, "world_position_x")``; KeyError/IndexError if there is no such field.
+        """
+        found = self.readers.get(key)
+        if found is not None or key in self._containers:
+            return found
         path = key if isinstance(key, tuple) else (key,)
         dt, offset = self.dtype, 0
         if path and isinstance(path[0], str) and path[0] not in dt.names:
             path = ("header", *path) if path[0] in self.header_dtype.names else path
-        result: tuple[Callable[[Buffer, int], tuple], int] | None = None
+        result: Reader | None = None
         try:
             for part in path:
                 if isinstance(part, str):
@@ -127,12 +139,13 @@ class Layout:
                     offset += index * stride
                     dt = np.dtype((base, shape[1:])) if len(shape) > 1 else base
             if dt.names is None and dt.subdtype is None:
-                s = _leaf_struct(dt)
-                if s is not None:  # (reader, offset): a tuple call beats a keyword partial
-                    result = (_chars_reader(s.unpack_from) if dt.kind == "S" else s.unpack_from, offset)
+                result = _leaf_reader(dt, offset)
         except (KeyError, TypeError) as exc:
             raise KeyError(f"{self.name} ({self.packet_format}) has no field {key!r}") from exc
-        self._accessors[key] = result
+        if result is None:
+            self._containers.add(key)
+        else:
+            self.readers[key] = result
         return result
 
     def __repr__(self) -> str:
@@ -140,21 +153,20 @@ class Layout:
 
 
 class Packet:
-    """A decoded datagram: a view over its bytes, with numpy access on demand."""
+    """A decoded datagram: a view over its bytes, with numpy access on demand.
 
-    __slots__ = ("_data", "buffer")
+    Each layout has its own subclass (made by :func:`_packet_class`) that carries the layout, the
+    format and packet id as class attributes and the header fields as fixed-offset properties,
+    so an instance holds nothing but the buffer until numpy is asked for.
+    """
+
+    __slots__ = ("_data", "_header", "buffer")
     ok = True
     # set per layout by _packet_class: the class itself carries the layout and its offsets
     layout: Layout
     packet_format: int
     packet_id: int
     name: str
-    _acc: dict
-
-    def __new__(cls, lay: Layout, buffer: Buffer) -> Packet:
-        pkt = _new_object(lay.cls)
-        pkt.buffer = buffer
-        return pkt
 
     # header fields (session_time, frame_identifier, session_uid, player_car_index) are
     # properties made per layout, reading the buffer at fixed offsets
@@ -165,19 +177,31 @@ class Packet:
         """The whole datagram as a numpy structured record over the buffer (zero-copy)."""
         try:
             return self._data
-        except AttributeError:  # made on first use: decode itself stays a few attribute stores
+        except AttributeError:  # made on first use: decode itself stores one attribute
             self._data = np.frombuffer(self.buffer, self.layout.dtype, count=1)[0]
             return self._data
 
     @property
     def header(self) -> np.void:
-        return self.data["header"]
+        """The header as a numpy structured record over the buffer's first bytes (zero-copy)."""
+        try:
+            return self._header
+        except AttributeError:
+            try:
+                self._header = self._data["header"]
+            except AttributeError:  # no full view yet: map only the header
+                self._header = np.frombuffer(self.buffer, self.layout.header_dtype, count=1)[0]
+            return self._header
 
     def __getitem__(self, key: Any) -> Any:
-        """``packet["car_motion_data", 3, "world_position_x"]``: scalar leaves via struct, else numpy."""
-        acc = self._acc.get(key) or self.layout.accessor(key)
-        if acc is not None:
-            return acc[0](self.buffer, acc[1])[0]
+        """``packet["car_motion_data", 3, "world_position_x"]``: scalar leaves via struct, else numpy.
+
+        Per-layout subclasses replace this with a closure over the layout's reader cache (one
+        dict lookup and one ``unpack_from``); this is their path for keys not cached yet.
+        """
+        reader = self.layout.reader(key)
+        if reader is not None:
+            return reader(self.buffer)[0]
         value: Any = self.data
         path = key if isinstance(key, tuple) else (key,)
         if isinstance(path[0], str) and path[0] not in self.layout.dtype.names:
@@ -203,25 +227,41 @@ class Packet:
 def _packet_class(lay: Layout) -> type[Packet]:
     """A Packet subclass for one layout, with the header reads compiled to fixed offsets."""
 
-    def reader(unpack: Any, offset: int) -> property:
-        return property(lambda self: unpack(self.buffer, offset)[0])
+    def field(code: str, offset: int) -> property:
+        unpack = struct.Struct(f"<{offset}x{code}").unpack_from
+        return property(lambda self: unpack(self.buffer)[0])
 
+    readers, generic = lay.readers, Packet.__getitem__
+
+    def __getitem__(self: Packet, key: Any) -> Any:
+        try:
+            return readers[key](self.buffer)[0]
+        except (KeyError, TypeError):  # not cached yet, a container, or an unhashable key
+            return generic(self, key)
+
+    __getitem__.__doc__ = generic.__doc__
     return type(
         f"Packet{lay.packet_format}{lay.name.title().replace('_', '')}",
         (Packet,),
         {
             "__slots__": (),
+            "__getitem__": __getitem__,
             "layout": lay,
             "packet_format": lay.packet_format,
             "packet_id": lay.packet_id,
             "name": lay.name,
-            "_acc": lay._accessors,
-            "session_time": reader(_F32, lay.off_session_time),
-            "frame_identifier": reader(_U32, lay.off_frame),
-            "session_uid": reader(_U64, lay.off_session_uid),
+            "session_time": field("f", lay.off_session_time),
+            "frame_identifier": field("I", lay.off_frame),
+            "session_uid": field("Q", lay.off_session_uid),
             "player_car_index": property(lambda self, _o=lay.off_player: self.buffer[_o]),
         },
     )
+
+
+def _wrap(lay: Layout, buffer: Buffer) -> Packet:
+    pkt = lay.cls()
+    pkt.buffer = buffer
+    return pkt
 
 
 class _Table:
@@ -239,9 +279,6 @@ class _Table:
             self.layouts[int(pid)] = lay
 
 
-_F32 = struct.Struct("<f").unpack_from
-_U32 = struct.Struct("<I").unpack_from
-_U64 = struct.Struct("<Q").unpack_from
 _TABLES: dict[int, _Table] = {fmt: _Table(fmt) for fmt in FORMATS}
 
 
@@ -277,25 +314,45 @@ def _reject(kind: RejectionKind, reason: str, size: int, fmt: int | None = None,
     return Rejection(kind, reason, size, fmt, pid)
 
 
-# format → (offset of packet_id, 256 slots indexed by packet id): a list index beats dict.get
-_FAST: dict[int, tuple[int, list[Layout | None]]] = {
-    f: (t.pid_offset, [t.layouts.get(i) for i in range(256)]) for f, t in _TABLES.items()
-}
-_new_object = object.__new__
+def _fast_table() -> list:
+    """``_FAST[d[0]][d[1]][d[5]][d[6]][len(d)]`` → the Packet class of a valid datagram ``d``.
+
+    Bytes 0-1 are the format (little-endian u16), the packet id is byte 5 (2019-2022) or byte 6
+    (2023+, after game_year), and the size must be the layout's. Every level is a list indexed by
+    a byte (a miss is None, so the next index raises TypeError) except the last, a dict keyed by
+    size (a miss raises KeyError). The level a format does not use (byte 6 for 2019-2022,
+    byte 5, the packet version, for 2023+) repeats the same entry 256 times.
+    """
+    fast: list = [None] * 256
+    for fmt, table in _TABLES.items():
+        lo, hi = fmt & 0xFF, fmt >> 8
+        if fast[lo] is None:
+            fast[lo] = [None] * 256
+        by_pid: list = [None] * 256
+        for pid, lay in table.layouts.items():
+            by_pid[pid] = {lay.size: lay.cls}
+        if table.pid_offset == 5:
+            fast[lo][hi] = [None if e is None else [e] * 256 for e in by_pid]
+        elif table.pid_offset == 6:
+            fast[lo][hi] = [by_pid] * 256
+        else:  # pragma: no cover - a new header shape needs its own level
+            raise AssertionError(f"packet id offset {table.pid_offset} of format {fmt}")
+    return fast
+
+
+_FAST = _fast_table()
 
 
 def decode(datagram: Any) -> Packet | Rejection:
     """Decode one UDP payload; returns a :class:`Packet` or a :class:`Rejection`, never raises."""
     if type(datagram) is bytes:  # the hot path: a valid datagram straight off a socket
-        n = len(datagram)
-        if n > 28:
-            entry = _FAST.get(datagram[0] | (datagram[1] << 8))
-            if entry is not None:
-                lay = entry[1][datagram[entry[0]]]
-                if lay is not None and lay.size == n:
-                    pkt = _new_object(lay.cls)
-                    pkt.buffer = datagram
-                    return pkt
+        try:
+            cls = _FAST[datagram[0]][datagram[1]][datagram[5]][datagram[6]][len(datagram)]
+        except (LookupError, TypeError):  # too short, unknown format/id, wrong size: say which
+            return _decode_checked(datagram)
+        pkt = cls()
+        pkt.buffer = datagram
+        return pkt
     return _decode_checked(datagram)
 
 
@@ -339,7 +396,7 @@ def _decode_checked(datagram: Any) -> Packet | Rejection:
                 fmt,
                 pid,
             )
-        return Packet(lay, datagram)
+        return _wrap(lay, datagram)
     except Exception as exc:  # never let a malformed datagram escape into a receive loop
         return _reject(RejectionKind.NOT_BYTES, f"undecodable datagram: {exc}", 0)
 
