@@ -102,3 +102,25 @@ def test_settings_precedence_defaults_file_env_flags(tmp_path, monkeypatch):
     bad.write_text("http_port = [")
     with pytest.raises(UsageError, match="not valid TOML"):
         load_settings(bad)
+
+
+def test_end_to_end_models_answer_requests_but_publish_no_curve():
+    engine = Engine(small_model("pilotnet"), "cpu", "eager", 1)
+    pipe = Pipeline(engine, settings(), ServerMetrics())
+    assert not pipe.publishes_curves
+    got = []
+    for i in range(3):
+        pipe.step([Arrival("a", frame_bytes("a", i)[0], 0)], lambda car, p: got.append(p))
+    assert got == []
+    resp = pipe.predict_images(np.zeros((engine.context, 66, 200, 3), np.uint8))
+    assert resp["control_points"] is None and set(resp["controls"]) == {"steer", "throttle"}
+
+
+def test_waypoint_models_answer_with_their_waypoints_and_the_fitted_curve():
+    engine = Engine(small_model("waypoint_no3d"), "cpu", "eager", 1)
+    pipe = Pipeline(engine, settings(), ServerMetrics())
+    resp = pipe.predict_images(np.full((engine.context, 66, 200, 3), 7, np.uint8), samples=5)
+    wp = np.array(resp["waypoints"])
+    assert wp.shape == (engine.metadata.num_waypoints, 2) and len(resp["control_points"]) == 8
+    np.testing.assert_allclose(np.array(resp["control_points"]), bezier.fit(wp, 7), atol=1e-6)
+    assert len(resp["trajectory"]) == 5
