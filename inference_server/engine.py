@@ -118,6 +118,9 @@ class Engine:
             if isinstance(m, (nn.AvgPool3d, nn.AdaptiveAvgPool3d)) and not getattr(m, "_dr_fp32_hook", False):
                 m.register_forward_pre_hook(_fp32_pool_hook)
                 m._dr_fp32_hook = True
+            if isinstance(m, nn.Conv3d):
+                # oneDNN's bf16 conv3d is ~1.5x faster on channels-last weights (same values, other layout)
+                m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last_3d)
         dev = self.device.type
 
         def encode(x: torch.Tensor) -> torch.Tensor:
