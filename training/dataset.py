@@ -136,6 +136,26 @@ class LabelledDataset:
             out[name] = self.arrays[name][ends]
         return out
 
+    def run_starts(self, split: str, context_length: int, run_length: int) -> np.ndarray:
+        """Window ends e whose next ``run_length`` − 1 frames also end windows of the same segment."""
+        ends = self.window_ends(split, context_length)
+        ok = np.isin(ends + run_length - 1, ends)
+        last = np.clip(ends + run_length - 1, 0, len(self) - 1)
+        ok &= self.arrays["segment"][last] == self.arrays["segment"][ends]
+        return ends[ok]
+
+    def run_batch(self, starts: np.ndarray, context_length: int, run_length: int) -> dict[str, np.ndarray]:
+        """Runs of ``run_length`` consecutive windows: frames (R, L+C−1, H, W, 3) — each frame once —
+        and the labels of the R·L windows (run-major)."""
+        span = np.arange(-(context_length - 1), run_length)
+        idx = starts[:, None] + span[None, :]
+        frames = np.asarray(self.frames[idx.ravel()]).reshape(len(starts), len(span), *self.frames.shape[1:])
+        ends = (starts[:, None] + np.arange(run_length)[None, :]).ravel()
+        out = {"frames": frames}
+        for name in ("positions", "velocities", "bezier", "controls", "speed"):
+            out[name] = self.arrays[name][ends]
+        return out
+
 
 def synthetic_dataset(
     out_dir: str | Path,

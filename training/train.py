@@ -66,6 +66,9 @@ class TrainConfig(BaseModel):
     num_waypoints: int | None = Field(default=None, ge=2)
     dropout: float = Field(default=0.0, ge=0, lt=1)
     model_id: str | None = None
+    run_length: int = Field(
+        default=8, ge=1, description="windows per run of consecutive windows sharing frames (1 = independent windows)"
+    )
     progress: bool = True
 
 
@@ -135,16 +138,18 @@ def _to_tensors(batch: dict[str, np.ndarray], device: torch.device) -> dict[str,
 class _Batches:
     """Windows for one epoch, gathered from the memory map one batch ahead in a thread."""
 
-    def __init__(self, ds: LabelledDataset, ends: np.ndarray, order: np.ndarray, batch_size: int, c: int):
-        self.ds, self.ends, self.order, self.bs, self.c = ds, ends, order, batch_size, c
+    def __init__(self, ds: LabelledDataset, ends: np.ndarray, order: np.ndarray, batch_size: int, c: int, run: int = 1):
+        self.ds, self.ends, self.order, self.bs, self.c, self.run = ds, ends, order, batch_size, c, run
         self.pool = ThreadPoolExecutor(1)
 
     def __len__(self) -> int:
         return math.ceil(len(self.order) / self.bs)
 
     def _get(self, i: int) -> dict[str, np.ndarray]:
-        sel = self.ends[self.order[i * self.bs : (i + 1) * self.bs]]
-        return self.ds.batch(np.sort(sel), self.c)
+        sel = np.sort(self.ends[self.order[i * self.bs : (i + 1) * self.bs]])
+        if self.run > 1:
+            return self.ds.run_batch(sel, self.c, self.run)
+        return self.ds.batch(sel, self.c)
 
     def __iter__(self):
         if len(self) == 0:
@@ -161,6 +166,25 @@ def _autocast(device: torch.device, bf16: bool):
     if not bf16:
         return nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+class RunForward(torch.nn.Module):
+    """Forward over runs of L consecutive windows: each frame goes through the 2D CNN once, and the
+    L windows of a run gather their C feature vectors from the run's L+C−1 (≈ C× less encoder work)."""
+
+    def __init__(self, model: DrivingModel, run_length: int):
+        super().__init__()
+        self.model, self.run_length = model, run_length
+        c = model.metadata.context_length
+        self.register_buffer("gather", torch.arange(run_length)[:, None] + torch.arange(c)[None, :], persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(R, L+C−1, 3, H, W) normalised → outputs of the R·L windows (run-major)."""
+        r, t = x.shape[:2]
+        feats = self.model.encode_frames(x.flatten(0, 1)).view(r, t, -1)
+        f = feats[:, self.gather].flatten(0, 1)  # (R·L, C, F)
+        windows = x[:, self.gather].flatten(0, 1) if getattr(self.model, "video", None) is not None else x
+        return self.model.head(f, windows)
 
 
 def forward_batch(model: DrivingModel, batch: dict[str, torch.Tensor], jitter: float = 0.0) -> torch.Tensor:
@@ -250,14 +274,23 @@ def train(cfg: TrainConfig) -> dict:
     model = build_model(metadata).to(device)
     if state:
         model.load_state_dict(state["state_dict"])
-    net = model
+    run = cfg.run_length if c > 1 else 1
+    if run > 1:
+        run = min(run, cfg.batch_size)
+        starts = ds.run_starts("train", c, run)
+        if len(starts) == 0:
+            run, starts = 1, train_ends
+    else:
+        starts = train_ends
+    net: torch.nn.Module = RunForward(model, run) if run > 1 else model
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[local_rank] if device.type == "cuda" else None
-        )
+        net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if device.type == "cuda" else None)
+    runs_per_batch = max(1, cfg.batch_size // run)
 
-    per_epoch = min(len(train_ends), cfg.train_limit) if cfg.train_limit else len(train_ends)
-    steps_per_epoch = math.ceil(math.ceil(per_epoch / world) / cfg.batch_size)
+    per_epoch = min(len(starts) * run, cfg.train_limit) if cfg.train_limit else len(starts) * run
+    if run > 1 and not cfg.train_limit:
+        per_epoch = len(train_ends)  # an epoch sees about every window once
+    steps_per_epoch = math.ceil(math.ceil(per_epoch / world) / (runs_per_batch * run))
     total_steps = cfg.epochs * steps_per_epoch
     if cfg.max_steps:
         total_steps = min(total_steps, cfg.max_steps)
@@ -327,21 +360,22 @@ def train(cfg: TrainConfig) -> dict:
         if world > 1:
             from torch.utils.data import DistributedSampler
 
-            sampler = DistributedSampler(range(len(train_ends)), num_replicas=world, rank=rank, seed=cfg.seed)
+            sampler = DistributedSampler(range(len(starts)), num_replicas=world, rank=rank, seed=cfg.seed)
             sampler.set_epoch(epoch)
             order = np.fromiter(iter(sampler), dtype=np.int64)
         else:
-            order = torch.randperm(len(train_ends), generator=sampler_gen).numpy()
-        if cfg.train_limit:
-            order = order[: math.ceil(cfg.train_limit / world)]
+            order = torch.randperm(len(starts), generator=sampler_gen).numpy()
+        order = order[: math.ceil(per_epoch / world / run)]
         running, nb = 0.0, 0
-        for np_batch in _Batches(ds, train_ends, order, cfg.batch_size, c):
+        for np_batch in _Batches(ds, starts, order, runs_per_batch, c, run):
             if step >= total_steps:
                 break
             batch = _to_tensors(np_batch, device)
-            if cfg.mirror > 0:
+            if cfg.mirror > 0:  # one flip per run: a run's windows share its frames
                 mask = (torch.rand(len(batch["frames"]), generator=mirror_gen) < cfg.mirror).to(device)
-                batch = augment.mirror(batch, mask)
+                batch = augment.mirror_labels(batch, mask.repeat_interleave(run)) | {
+                    "frames": augment.mirror_frames(batch["frames"], mask)
+                }
             with _autocast(device, cfg.bf16):
                 pred = net(augment.to_model_input(batch["frames"], model.input_mean, model.input_std, cfg.jitter))
             loss, _ = model_loss(metadata.output, pred.float(), batch, metadata.horizon_s)
@@ -356,7 +390,7 @@ def train(cfg: TrainConfig) -> dict:
             nb += 1
             running += loss.item()
             step_losses.append(loss.item())
-            seen += len(batch["frames"])
+            seen += len(batch["positions"])
             if progress is not None:
                 progress.update(1)
                 progress.set_postfix(loss=f"{running / nb:.4f}", ep=epoch)

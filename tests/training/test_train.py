@@ -109,3 +109,24 @@ def test_colour_jitter_keeps_range():
     x = torch.rand(3, 5, 3, 66, 200)
     y = augment.colour_jitter(x, 0.3)
     assert y.min() >= 0 and y.max() <= 1 and not torch.equal(x, y)
+
+
+@pytest.mark.parametrize("name", ["cnn_lstm", "bezier_no3d", "bezier"])
+def test_run_forward_equals_window_forward(tiny, name):
+    """Runs of consecutive windows share frames; the outputs equal those of independent windows."""
+    from inference_server.models.registry import build_model, default_metadata
+    from training.train import RunForward
+
+    extra = {"conv3d_width": 0.25, "extra_calls": 4} if name == "bezier" else {}
+    model = build_model(default_metadata(name, hidden_size=16, extra=extra)).eval()
+    ds = LabelledDataset.open(tiny)
+    c, run = 5, 4
+    starts = ds.run_starts("train", c, run)[:2]
+    rb = ds.run_batch(starts, c, run)
+    ends = (starts[:, None] + np.arange(run)[None]).ravel()
+    wb = ds.batch(ends, c)
+    np.testing.assert_array_equal(rb["positions"], wb["positions"])
+    with torch.no_grad():
+        x_runs = augment.to_model_input(torch.from_numpy(rb["frames"]), model.input_mean, model.input_std)
+        x_win = augment.to_model_input(torch.from_numpy(wb["frames"]), model.input_mean, model.input_std)
+        torch.testing.assert_close(RunForward(model, run)(x_runs), model(x_win), rtol=1e-4, atol=1e-4)
