@@ -55,6 +55,7 @@ def register(subparsers) -> None:
         default=None,
         help="drive a lockstep simulator (deepracing sim --lockstep): exactly one command per prediction",
     )
+    p.add_argument("--lockstep-idle-ms", type=float, help="lockstep: safe command after this long without one")
     p.add_argument("--tick-hz", type=float, help="least command rate between predictions (default 60)")
     p.add_argument("--status-interval", type=float, dest="status_interval_s", help="seconds between status lines")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
@@ -83,6 +84,7 @@ _FLAGS = (
     "watch_server",
     "tick_hz",
     "lockstep",
+    "lockstep_idle_ms",
     "status_interval_s",
 )
 

@@ -16,7 +16,9 @@ latency; later ones re-issue the same prediction.
 
 Lockstep (``lockstep = true``, for ``deepracing sim --lockstep``, where every joystick command
 advances the world): exactly one command per prediction, no ticks, no age limits and no latency
-compensation — the simulated world waits for the loop, so wall-clock age means nothing there.
+compensation — the simulated world waits for the loop, so wall-clock age means nothing there. Only
+when no prediction came for ``lockstep_idle_ms`` (the server is still filling its first window of
+C frames, or a frame was dropped) does a safe command advance the world, brake on.
 """
 
 from __future__ import annotations
@@ -202,6 +204,7 @@ class ControllerNode:
         """The control loop; returns when ``stop`` is set or after ``duration_s`` seconds."""
         period_ns = int(1e9 / self.s.tick_hz)
         lockstep = self.s.lockstep
+        idle_ns = int(self.s.lockstep_idle_ms * 1e6)
         last_pub = 0
         last_reason: str | None = "start"
         last_control: tuple[int, float] | None = None  # (monotonic ns, telemetry session time)
@@ -219,7 +222,8 @@ class ControllerNode:
             with self._lock:
                 pred = self._pred
             if lockstep:
-                wake_at = now + 250_000_000  # only new predictions matter; wake now and then for stop/status
+                # only new predictions matter, or the idle limit (wake now and then for stop/status too)
+                wake_at = min(now + 250_000_000, last_pub + idle_ns)
             else:
                 wake_at = last_pub + period_ns
                 if pred is not None:
@@ -241,7 +245,11 @@ class ControllerNode:
             )
             if lockstep:
                 if not new_pred:
-                    continue  # each command advances a lockstep world: exactly one per prediction
+                    if now - last_pub < idle_ns:
+                        continue  # each command advances a lockstep world: one per prediction
+                    # the loop stalled (the server has no full window yet, or dropped a frame): advance the
+                    # world one command with the brake on, so a new frame comes
+                    reason = reason or f"lockstep: no new prediction for {self.s.lockstep_idle_ms:g} ms"
             elif not (new_pred or now - last_pub >= period_ns or reason != last_reason):
                 continue
             cmd = None

@@ -8,6 +8,7 @@ telemetry, subscribes the commands, and kills / freezes / restarts the source.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -286,26 +287,36 @@ def test_controller_never_imports_torch():
 
 @pytest.mark.timeout(60)
 def test_lockstep_sends_exactly_one_command_per_prediction(loop):
-    # a lockstep world advances once per command: no ticks, no safe chatter, no wall-clock age limits
-    p = loop.start_controller_quiet("--lockstep")
-    time.sleep(0.5)
-    assert not loop.since(0), "lockstep controller sent commands before any prediction"
+    # a lockstep world advances once per command: no ticks, no wall-clock age limits
+    p = loop.start_controller_quiet("--lockstep", "--lockstep-idle-ms", "400")
+    # no prediction yet: only the idle keep-alive, a safe command every 400 ms, advances the world
+    time.sleep(1.5)
+    boot = loop.since(0)
+    assert 2 <= len(boot) <= 5, [c.reason for _, c in boot]
+    assert all(c.safe and c.steer == 0.0 for _, c in boot)
+    gaps = [(b[0] - a[0]) / 1e6 for a, b in itertools.pairwise(boot)]
+    assert all(g >= 380 for g in gaps), gaps
     # predictions 300 ms "old" at 20 Hz: a slow model in a world that waits for it
     src = loop.start_source("--rate", "20", "--pipeline-ms", "300")
-    assert first_normal(loop, 0, 15.0)
+    got = first_normal(loop, 0, 15.0)
+    assert got
     time.sleep(1.5)
-    src.send_signal(signal.SIGSTOP)
-    time.sleep(0.3)
+    os.kill(src.pid, signal.SIGSTOP)
+    t_stop = time.monotonic_ns()
+    time.sleep(0.1)
     with loop.lock:
-        cmds = [c for _, c in loop.commands]
-        preds = len(loop.predictions)
-    time.sleep(0.4)
-    assert len(loop.since(0)) == len(cmds), "commands kept coming without predictions"
-    with_cont(src)
-    assert all(not c.safe for c in cmds)
-    frames = [c.source_frame_id for c in cmds]
+        during = [c for ts, c in loop.commands if got[0] <= ts <= t_stop]
+        preds = sum(1 for ts, _ in loop.predictions if got[0] - 5e7 <= ts <= t_stop)
+    assert all(not c.safe for c in during), "a safe command while predictions flowed"
+    frames = [c.source_frame_id for c in during]
     assert len(frames) == len(set(frames)), "a prediction was followed twice"
-    assert preds - 2 <= len(cmds) <= preds
+    assert preds - 2 <= len(during) <= preds + 1
+    # predictions stop: silence, then the idle keep-alive (safe), not a tick stream
+    time.sleep(0.2)
+    assert len(loop.since(t_stop + 50_000_000)) == 0
+    idle = first_safe(loop, t_stop, 3.0)
+    with_cont(src)
+    assert idle and (idle[0] - t_stop) / 1e6 >= 300
     p.send_signal(signal.SIGTERM)
     p.communicate(timeout=10)
 
