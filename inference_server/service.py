@@ -86,6 +86,7 @@ class InferenceService:
         return (
             f"server {self.settings.name}: {len(self.pipeline.sessions)} car(s), {r['rate_hz']:.1f} pred/s, "
             f"p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (capture→publish), dropped {int(drops)}, "
+            f"deadline misses {int(self.metrics.registry.get_sample_value('deepracing_server_deadline_misses_total') or 0)}, "
             f"{self.engine.accel} on {self.engine.device}"
         )
 

@@ -362,6 +362,24 @@ def describe_checkpoint(path: Path) -> str:
     )
 
 
+def pick_checkpoint() -> tuple[Path, str]:
+    """The shipped checkpoint; until one is shipped, the newest one our pipeline made under runs/ (said so)."""
+    from inference_server.config import default_checkpoint
+    from protocol.errors import UsageError
+
+    try:
+        return default_checkpoint(), ""
+    except UsageError:
+        runs = Path(__file__).resolve().parents[1] / "runs"
+        made = sorted(runs.rglob("*.pt"), key=lambda p: p.stat().st_mtime) if runs.is_dir() else []
+        if not made:
+            raise
+        return made[-1], (
+            f"no checkpoint is shipped yet: using the newest one our pipeline has made, {made[-1]} "
+            "(pass --checkpoint to choose)"
+        )
+
+
 def build_roles(args, endpoint: str, instance: str, udp_port: int, log_dir: Path, metrics_json: Path) -> list[Role]:
     # every role also listens on a free loopback port: the router's gossip then links the roles directly
     # (one hop agent → server → controller → agent, no detour through the router process)
@@ -420,10 +438,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.laps < 1:
         raise UsageError("--laps must be at least 1")
+    note = ""
     if args.checkpoint is None:
-        from inference_server.config import default_checkpoint
-
-        args.checkpoint = default_checkpoint()
+        args.checkpoint, note = pick_checkpoint()
     if not args.checkpoint.is_file():
         raise UsageError(f"checkpoint {args.checkpoint} does not exist")
     max_wall = args.duration if args.duration is not None else 900.0
@@ -440,6 +457,8 @@ def run(args: argparse.Namespace) -> int:
         f"[bold]DeepRacing demo[/bold]: {args.laps} lap(s) of {args.track!r}"
         f"{' (lockstep)' if args.lockstep else ''}; checkpoint {describe_checkpoint(args.checkpoint)}"
     )
+    if note:
+        out.line(note)
     out.line(f"Zenoh router (this process) on {endpoint}; logs in {log_dir}")
 
     router = zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="router", listen=[endpoint]).to_json5()))
