@@ -518,6 +518,13 @@ def run(args: argparse.Namespace) -> int:
     return 130 if interrupted else code
 
 
+def _sim_ready(instance: str) -> bool:
+    """The simulator has created its screen and joystick (it does so once its track is loaded)."""
+    from protocol.shm import joystick_name, screen_name
+
+    return all((Path("/dev/shm") / n).exists() for n in (screen_name(instance), joystick_name(instance)))
+
+
 def _wait_ready(
     router,
     by_name: dict[str, Role],
@@ -545,7 +552,10 @@ def _wait_ready(
             if name not in ready and _alive(router, role, ident):
                 ready.add(name)
                 out.line(f"  {name} ready after {time.monotonic() - t0:.1f} s")
-        if len(ready) == len(need):
+        if "agent" in need and "sim" not in ready and _sim_ready(instance):
+            ready.add("sim")
+            out.line(f"  sim ready after {time.monotonic() - t0:.1f} s")
+        if len(ready - {"sim"}) == len(need) and ("agent" not in need or "sim" in ready):
             return "ready"
         time.sleep(0.2)
     out.line(f"[red]not ready after {timeout_s:.0f} s: waiting for {sorted(set(need) - ready)}[/red]")
