@@ -298,7 +298,12 @@ class HttpServer:
         deadline = time.monotonic() + timeout_s
         while not self.server.started:
             if not self._thread.is_alive():
-                raise OSError(f"HTTP server could not start on {self.host}:{self.port} (port in use?)")
+                from protocol.errors import UsageError
+
+                raise UsageError(
+                    f"the HTTP API could not listen on {self.host}:{self.port} (in use?): pass another "
+                    "--http-port, 0 for any free port, or --no-http"
+                )
             if time.monotonic() > deadline:
                 raise TimeoutError("HTTP server did not start in time")
             time.sleep(0.02)

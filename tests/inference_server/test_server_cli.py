@@ -28,6 +28,34 @@ def test_user_mistakes_are_one_line_errors(tmp_path):
     assert dev.returncode == 2 and "device" in dev.stderr and "Traceback" not in dev.stderr
 
 
+def test_http_port_in_use_is_a_clear_error(tmp_path):
+    import socket
+
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, small_model("bezier_no3d"))
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = subprocess.run(
+            [
+                *CLI,
+                "--checkpoint",
+                str(ckpt),
+                "--accel",
+                "eager",
+                "--http-port",
+                str(port),
+                "--listen",
+                f"tcp/127.0.0.1:{free_port()}",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert r.returncode == 2 and "--http-port" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
 def test_server_process_becomes_ready_serves_http_and_exits_cleanly_on_sigint(tmp_path):
     ckpt = tmp_path / "m.pt"
     save_checkpoint(ckpt, small_model("bezier_no3d"))
