@@ -75,10 +75,10 @@ class ControllerSettings(BaseSettings):
         "no ticks, no age limits, no latency compensation",
     )
     lockstep_idle_ms: float = Field(
-        default=500.0,
+        default=250.0,
         gt=0,
         description="lockstep: with no prediction for this long, one safe command advances the world "
-        "(the server needs C frames before its first prediction)",
+        "(the server needs C frames before its first prediction; keep it under the server's 0.5 s gap limit)",
     )
     tick_hz: float = Field(
         default=60.0, ge=1, le=1000, description="a command is sent on every prediction and at least this often"
