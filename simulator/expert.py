@@ -33,6 +33,7 @@ class ExpertConfig(BaseModel):
     speed_gain: float = Field(3.0, gt=0, description="speed loop gain (1/s)")
     preview_s: float = Field(0.15, ge=0, description="look this far ahead in the speed profile (actuator lags)")
     steer_gain: float = Field(1.0, gt=0, description="multiplies the pure-pursuit angle")
+    error_lookahead: float = Field(4.0, ge=0, description="extra lookahead per metre off the line (beyond 0.5 m)")
     slip_margin: float = Field(1.0, gt=0, description="steering limit: kinematic angle + this × peak slip angle")
 
 
@@ -120,7 +121,10 @@ class ExpertDriver:
         xz = state.xz
         i = self._nearest(xz)
         v = state.speed
-        lookahead = max(c.min_lookahead_m, c.gamma_s * v)
+        # Off the line (a perturbed start, a recovery), look further ahead: a gentle rejoin
+        # instead of a snap that would spin the car.
+        err = float(np.sqrt(np.sum((self.line_xy[i] - xz) ** 2)))
+        lookahead = max(c.min_lookahead_m, c.gamma_s * v) + c.error_lookahead * max(0.0, err - 0.5)
         # Ego frame at the rear axle: x forward, y left.
         f = np.array([math.cos(state.yaw), math.sin(state.yaw)])
         left = np.array([f[1], -f[0]])
@@ -183,14 +187,19 @@ def drive_laps(sim: Simulator, expert: ExpertDriver, laps: int, max_time_s: floa
 
 
 def perturb(
-    sim: Simulator, rng: np.random.Generator, max_lateral_m: float = 2.0, max_heading_rad: float = 0.1
+    sim: Simulator,
+    rng: np.random.Generator,
+    max_lateral_m: float = 2.0,
+    max_heading_rad: float = 0.08,
+    speed_fraction: float = 0.7,
 ) -> SimState:
-    """Reset the car to a random point near the racing line (offset and heading error) so the
-    expert's recovery can be recorded; the speed starts at 85 % of the profile there."""
+    """Reset the car to a random point near the racing line (offset and heading error, uniform
+    in ±max) at ``speed_fraction`` of the profile speed there, so the expert's recovery can be
+    recorded. Call ``expert.reset()`` afterwards."""
     tr = sim.track
     s = float(rng.uniform(0, tr.length))
     lat = float(rng.uniform(-max_lateral_m, max_lateral_m))
     hdg = float(rng.uniform(-max_heading_rad, max_heading_rad))
     prof = speed_profile(tr.raceline, sim.config.vehicle)
     i = int(np.argmin(np.abs(((tr.raceline_progress - s) + tr.length / 2) % tr.length - tr.length / 2)))
-    return sim.reset(progress=s, lateral=lat, heading=hdg, speed=0.85 * float(prof[i]))
+    return sim.reset(progress=s, lateral=lat, heading=hdg, speed=speed_fraction * float(prof[i]))

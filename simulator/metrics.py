@@ -1,8 +1,9 @@
 """Closed-loop driving metrics (the paper's §Evaluation), shared by the simulator and evaluation.
 
 Feed poses in time order (``update``); laps are counted by unwrapped progress along the track's
-centre line — a lap ends when the progress passes the next multiple of the track length, so
-starting anywhere works and no start zone is needed. Per lap:
+centre line from the first pose — a lap ends each time the car has covered one more track length
+of progress, so a drive may start anywhere (a perturbed reset, mid-lap) and no start zone is
+needed; driving backwards undoes progress. Per lap:
 
 * ``boundary_failures`` (NBF): number of excursions — maximal runs of samples where any corner of
   the car's footprint (length × width, oriented by the heading) lies beyond a track limit;
@@ -80,7 +81,7 @@ class ClosedLoopMetrics:
         out = float(tr.distance_outside(pts[1:]).max())
         s0 = float(s[0])
         if self._last_s is None:
-            self._acc = s0 if s0 < tr.length / 2 else s0 - tr.length
+            self._acc = 0.0  # laps are counted from where the drive starts
         else:
             ds = s0 - self._last_s
             if ds > tr.length / 2:

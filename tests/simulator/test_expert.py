@@ -1,0 +1,73 @@
+"""The expert driver: the paper's oracle figures on Australia and the built-in circuit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from simulator.expert import ExpertConfig, ExpertDriver, drive, drive_laps, perturb, speed_profile
+from simulator.world import SimConfig, Simulator
+
+
+def _check(metrics, laps: int, lap_time: tuple[float, float] | None = None) -> None:
+    done = [lap for lap in metrics.laps() if lap.completed]
+    assert len(done) == laps
+    for lap in done:
+        assert lap.boundary_failures == 0, lap
+        assert lap.mean_raceline_distance_m <= 0.34, lap
+        if lap_time:
+            assert lap_time[0] <= lap.lap_time_s <= lap_time[1], lap
+
+
+def _expert_run(track: str, laps: int):
+    sim = Simulator(SimConfig(track=track), seed=0)
+    expert = ExpertDriver(sim.track, sim.config.vehicle)
+    return drive_laps(sim, expert, laps)
+
+
+# Ten laps take ~15–20 s each here, so they run by default (the brief: slow only beyond 60 s).
+def test_builtin_ten_laps():
+    _check(_expert_run("builtin", 10), 10, (50.0, 80.0))
+
+
+def test_australia_ten_laps(australia_prefix):
+    _check(_expert_run(australia_prefix, 10), 10, (80.0, 100.0))
+
+
+def test_speed_profile_respects_limits():
+    sim = Simulator()
+    rl = sim.track.raceline
+    v = speed_profile(rl, sim.config.vehicle)
+    assert v.max() <= 90.0 and v.min() > 15.0
+    # never faster than the grip allows in a corner
+    k = np.abs(rl.curvature)
+    k = np.convolve(np.concatenate([k[-8:], k, k[:8]]), np.ones(17) / 17, mode="valid")  # as the profile sees it
+    lim = np.array([sim.config.vehicle.lateral_limit(x) for x in v])
+    assert np.all(v**2 * k <= lim * ExpertConfig().grip_fraction * 1.01)
+    # braking zones: the profile falls before the tightest corner
+    i = int(np.argmax(k))
+    assert v[(i - 150) % len(v)] > v[i] + 10
+
+
+def test_lateral_offset_and_speed_scale():
+    sim = Simulator()
+    ex = ExpertDriver(sim.track, sim.config.vehicle, ExpertConfig(lateral_offset_m=1.0, speed_scale=0.8))
+    sim.reset(progress=100.0, speed=30.0)
+    st = drive(sim, ex, 60 * 20)
+    d = sim.track.raceline.project(st.xz[None])[1][0]
+    assert d == pytest.approx(1.0, abs=0.4)  # follows the line shifted 1 m to the left
+    assert st.speed < 0.85 * 90
+
+
+def test_recovers_from_perturbed_starts():
+    sim = Simulator(seed=3)
+    ex = ExpertDriver(sim.track, sim.config.vehicle)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        st = perturb(sim, rng, max_lateral_m=2.0, max_heading_rad=0.08)
+        ex.reset()
+        start = abs(sim.track.raceline.project(st.xz[None])[1][0])
+        m = drive_laps(sim, ex, 1, max_time_s=8.0)
+        end = float(sim.track.raceline_distance(sim.state.xz[None])[0])
+        assert end < 0.6, (start, end)
+        assert sum(lap.boundary_failures for lap in m.laps()) == 0

@@ -1,0 +1,80 @@
+"""The driver's view: shapes, content, motion between frames, variation, speed."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from simulator.expert import ExpertDriver, drive
+from simulator.world import LookConfig, SimConfig, Simulator
+
+
+@pytest.fixture(scope="module")
+def sim() -> Simulator:
+    s = Simulator(SimConfig(track="builtin"), seed=0)
+    drive(s, ExpertDriver(s.track, s.config.vehicle), 600)  # 10 s in: on the main straight at speed
+    return s
+
+
+@pytest.mark.parametrize("size", [(1280, 720), (200, 66), (320, 240)])
+def test_shapes_and_content(sim, size):
+    w, h = size
+    img = sim.render(w, h)
+    assert img.shape == (h, w, 3) and img.dtype == np.uint8
+    colours = np.unique(img.reshape(-1, 3), axis=0)
+    assert len(colours) >= 8  # sky, trees, grass, asphalt, lines, barriers, posts, cockpit...
+    top = img[: h // 8].reshape(-1, 3).mean(axis=0)
+    assert top[2] > top[0] and top[2] > 150  # blue sky at the top
+    road = img[int(h * 0.7), w // 3]  # asphalt ahead, left of the nose
+    assert abs(int(road[0]) - int(road[1])) < 15 and 40 < road[0] < 110  # grey
+
+
+def test_default_size_is_1280x720(sim):
+    assert sim.render().shape == (720, 1280, 3)
+
+
+def test_motion_shows_between_frames(sim):
+    a = sim.render(200, 66).astype(int)
+    sim.step(0.0, 1.0, 0.0)
+    b = sim.render(200, 66).astype(int)
+    changed = np.mean(np.any(a != b, axis=2))
+    assert changed > 0.01  # roadside things moved by one 60 Hz frame at speed
+
+
+def test_right_limit_is_drawn_on_the_right():
+    """2 m from the right limit on a straight: its white line is just right of centre, the left
+    line is out of view, and left of centre is asphalt."""
+    s = Simulator(SimConfig(track="builtin", look=LookConfig(show_cockpit=False)), seed=0)
+    tr = s.track
+    i = int(np.argmin(np.abs(tr.raceline_progress - 200.0)))
+    rl_lat = float(tr.lateral_offset(tr.raceline.xy[i : i + 1])[0])
+    s.reset(progress=200.0, lateral=-(tr.w_right[200] - 2.0) - rl_lat, speed=30.0)
+    assert tr.lateral_offset(s.state.xz[None])[0] == pytest.approx(-(tr.w_right[200] - 2.0), abs=0.2)
+    img = s.render(640, 360)
+    row = img[205].astype(int)  # ≈ 10 m ahead
+    white = np.nonzero(np.all(row > 215, axis=1))[0]
+    assert len(white) and white.min() > 320 and white.min() < 420  # the right line, ≈ 2 m right at 10 m
+    left = row[:300]
+    assert np.all(np.abs(left[:, 0] - left[:, 1]) < 15)  # grey asphalt all the way on the left
+
+
+def test_look_variation_is_seeded():
+    cfg = SimConfig(track="builtin", look=LookConfig(colour_jitter=0.2, brightness=0.8))
+    a = Simulator(cfg, seed=1).render(200, 66)
+    b = Simulator(cfg, seed=1).render(200, 66)
+    c = Simulator(cfg, seed=2).render(200, 66)
+    plain = Simulator(SimConfig(track="builtin"), seed=1).render(200, 66)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert a.mean() < plain.mean()  # darker
+
+
+def test_fast_path_speed(sim):
+    sim.render(200, 66)
+    t0 = time.perf_counter()
+    for _ in range(50):
+        sim.render(200, 66)
+    per_frame = (time.perf_counter() - t0) / 50
+    assert per_frame < 0.010  # ~1.7 ms on a quiet core; generous for a shared machine
