@@ -3,15 +3,24 @@
     .venv/bin/python benchmarks/bench_f1_decode.py [--repeat 7] [--quick]
 
 1. per-datagram decode (streaming): every datagram of the F1 2019 capture vs f1-2019-telemetry, and
-   of the F1 25 capture vs f1-packets 2025.1.1. "Decode" = build a typed object whose fields can
-   be read, then read two fields (the header's session time and one body field of the player's
-   car, the same two for both libraries). Also shown: decode alone, and ours through numpy.
+   of the F1 25 capture vs f1-packets 2025.1.1, in capture order.
+   "decode only": bytes -> the library's typed packet object, nothing read.
+   "decode + 2 field reads": then read the header's session time and one body field of the
+   player's car (per packet type, the same field on both sides). Both sides do the same work
+   through the same code shape: the header field inline, the body field through one lambda
+   ``(packet, player_index) -> value`` per packet type (ours builds its key tuple inside it, as a
+   caller would: ``p["car_motion_data", i, "world_position_x"]`` vs
+   ``p.carMotionData[i].worldPositionX``). Also shown: ours through the numpy view.
 2. batch: f1.decode_capture of f1-25-catalunya.pcap into one structured array per packet type
    (every field of every datagram) vs the peer decoding datagram by datagram, (a) building the
    same columns (every leaf field into per-field lists → numpy), (b) extracting only the player
    car's ego columns, (c) decoding only. Both sides start from the datagrams in memory; ours is
    also timed from the pcap file.
-Figures are best-of-N wall times; ratios are peer / ours measured in this run.
+Per-datagram figures are the best of N rounds, each round running every variant once in turn (so a
+burst of load from other processes hits all variants alike); batch figures are best-of-N times.
+Times are this thread's CPU time (``time.thread_time``) by default, so time spent descheduled by other
+processes on a shared machine does not count; on a quiet machine it equals wall time
+(``--clock wall`` measures wall time). Ratios are peer / ours measured in this run.
 """
 
 from __future__ import annotations
@@ -32,117 +41,200 @@ sys.path.insert(0, str(ROOT))
 from protocol import f1  # noqa: E402
 
 CAPTURES = ROOT / ".." / "shared" / "data" / "captures"
+TARGET = 3.0  # issue 2: per-datagram decode >= 3x each peer
 
-# one body field per packet id: (our key with the player index as "P", peer 2019 getter, peer 2025 getter)
-BODY_2019: dict[int, tuple[Any, Callable[[Any, int], Any]]] = {
-    0: (("car_motion_data", "P", "world_position_x"), lambda p, i: p.carMotionData[i].worldPositionX),
-    1: ("track_length", lambda p, i: p.trackLength),
-    2: (("lap_data", "P", "lap_distance"), lambda p, i: p.lapData[i].lapDistance),
-    3: ("event_string_code", lambda p, i: p.eventStringCode),
-    4: ("num_active_cars", lambda p, i: p.numActiveCars),
-    5: (("car_setups", "P", "front_wing"), lambda p, i: p.carSetups[i].frontWing),
-    6: (("car_telemetry_data", "P", "speed"), lambda p, i: p.carTelemetryData[i].speed),
-    7: (("car_status_data", "P", "fuel_in_tank"), lambda p, i: p.carStatusData[i].fuelInTank),
+Getter = Callable[[Any, int], Any]
+
+# one body field per packet id, read by (ours, peer) getters of (packet, player car index)
+BODY_2019: dict[int, tuple[Getter, Getter]] = {
+    0: (lambda p, i: p["car_motion_data", i, "world_position_x"], lambda p, i: p.carMotionData[i].worldPositionX),
+    1: (lambda p, i: p["track_length"], lambda p, i: p.trackLength),
+    2: (lambda p, i: p["lap_data", i, "lap_distance"], lambda p, i: p.lapData[i].lapDistance),
+    3: (lambda p, i: p["event_string_code"], lambda p, i: p.eventStringCode),
+    4: (lambda p, i: p["num_active_cars"], lambda p, i: p.numActiveCars),
+    5: (lambda p, i: p["car_setups", i, "front_wing"], lambda p, i: p.carSetups[i].frontWing),
+    6: (lambda p, i: p["car_telemetry_data", i, "speed"], lambda p, i: p.carTelemetryData[i].speed),
+    7: (lambda p, i: p["car_status_data", i, "fuel_in_tank"], lambda p, i: p.carStatusData[i].fuelInTank),
 }
-BODY_2025: dict[int, tuple[Any, Callable[[Any, int], Any]]] = {
-    0: (("car_motion_data", "P", "world_position_x"), lambda p, i: p.car_motion_data[i].world_position_x),
-    1: ("track_length", lambda p, i: p.track_length),
-    2: (("lap_data", "P", "lap_distance"), lambda p, i: p.lap_data[i].lap_distance),
-    3: ("event_string_code", lambda p, i: p.event_string_code),
-    4: ("num_active_cars", lambda p, i: p.num_active_cars),
-    5: (("car_setup_data", "P", "front_wing"), lambda p, i: p.car_setup_data[i].front_wing),
-    6: (("car_telemetry_data", "P", "speed"), lambda p, i: p.car_telemetry_data[i].speed),
-    7: (("car_status_data", "P", "fuel_in_tank"), lambda p, i: p.car_status_data[i].fuel_in_tank),
-    8: ("num_cars", lambda p, i: p.num_cars),
-    9: ("num_players", lambda p, i: p.num_players),
-    10: (("car_damage_data", "P", "floor_damage"), lambda p, i: p.car_damage_data[i].floor_damage),
-    11: ("num_laps", lambda p, i: p.num_laps),
-    12: ("fitted_idx", lambda p, i: p.fitted_idx),
-    13: ("front_wheels_angle", lambda p, i: p.front_wheels_angle),
+BODY_2025: dict[int, tuple[Getter, Getter]] = {
+    0: (
+        lambda p, i: p["car_motion_data", i, "world_position_x"],
+        lambda p, i: p.car_motion_data[i].world_position_x,
+    ),
+    1: (lambda p, i: p["track_length"], lambda p, i: p.track_length),
+    2: (lambda p, i: p["lap_data", i, "lap_distance"], lambda p, i: p.lap_data[i].lap_distance),
+    3: (lambda p, i: p["event_string_code"], lambda p, i: p.event_string_code),
+    4: (lambda p, i: p["num_active_cars"], lambda p, i: p.num_active_cars),
+    5: (lambda p, i: p["car_setup_data", i, "front_wing"], lambda p, i: p.car_setup_data[i].front_wing),
+    6: (lambda p, i: p["car_telemetry_data", i, "speed"], lambda p, i: p.car_telemetry_data[i].speed),
+    7: (lambda p, i: p["car_status_data", i, "fuel_in_tank"], lambda p, i: p.car_status_data[i].fuel_in_tank),
+    8: (lambda p, i: p["num_cars"], lambda p, i: p.num_cars),
+    9: (lambda p, i: p["num_players"], lambda p, i: p.num_players),
+    10: (lambda p, i: p["car_damage_data", i, "floor_damage"], lambda p, i: p.car_damage_data[i].floor_damage),
+    11: (lambda p, i: p["num_laps"], lambda p, i: p.num_laps),
+    12: (lambda p, i: p["fitted_idx"], lambda p, i: p.fitted_idx),
+    13: (lambda p, i: p["front_wheels_angle"], lambda p, i: p.front_wheels_angle),
     14: (
-        ("player_session_best_data_set", "lap_time_in_ms"),
+        lambda p, i: p["player_session_best_data_set", "lap_time_in_ms"],
         lambda p, i: p.player_session_best_data_set.lap_time_in_ms,
     ),
-    15: ("num_laps", lambda p, i: p.num_laps),
+    15: (lambda p, i: p["num_laps"], lambda p, i: p.num_laps),
 }
+
+
+CLOCK: Callable[[], float] = time.thread_time  # --clock wall: time.perf_counter
 
 
 def best(fn: Callable[[], Any], repeat: int) -> float:
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(CLOCK() - t0)
     return min(times)
 
 
+def best_interleaved(fns: dict[str, Callable[[], Any]], repeat: int) -> dict[str, float]:
+    """Best-of-``repeat`` wall time of each function, the functions taking turns in every round."""
+    times = dict.fromkeys(fns, float("inf"))
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t0 = CLOCK()
+            fn()
+            times[name] = min(times[name], CLOCK() - t0)
+    return times
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (bytes, np.bytes_)):
+        return bytes(a) == bytes(b)
+    return a == b or (a != a and b != b)  # NaN == NaN here
+
+
 def per_datagram(
-    title: str, datagrams: list[bytes], peer_decode: Callable[[bytes], Any], table: dict, loops: int, repeat: int
+    title: str,
+    datagrams: list[bytes],
+    peer_decode: Callable[[bytes], Any],
+    peer_session_time: str,
+    table: dict[int, tuple[Getter, Getter]],
+    loops: int,
+    repeat: int,
 ) -> list[tuple[str, float]]:
     """ns per datagram for ours and the peer over the capture's datagrams (each `loops` times)."""
-    work: list[tuple[bytes, Any, Callable[[Any, int], Any]]] = []
+    work: list[tuple[bytes, int, Getter, Getter]] = []
     for d in datagrams:
-        pkt = f1.decode(d)
-        key, getter = table[pkt.packet_id]
-        if isinstance(key, tuple):
-            key = tuple(pkt.player_car_index if k == "P" else k for k in key)
-        work.append((d, key, getter))
-    # both sides must see the same values
-    for d, key, getter in work:
         pkt, peer = f1.decode(d), peer_decode(d)
-        ours_v, peer_v = pkt[key], getter(peer, pkt.player_car_index)
-        if isinstance(ours_v, (bytes, np.bytes_)):
-            ours_v = bytes(ours_v)
-            peer_v = bytes(peer_v)
-        assert ours_v == peer_v, (key, ours_v, peer_v)
+        ours_get, peer_get = table[pkt.packet_id]
+        i = pkt.player_car_index
+        # both sides must see the same values
+        assert _same(pkt.session_time, getattr(peer.header, peer_session_time)), pkt
+        assert _same(ours_get(pkt, i), peer_get(peer, i)), (pkt, ours_get(pkt, i), peer_get(peer, i))
+        work.append((d, i, ours_get, peer_get))
     work = work * loops
     n = len(work)
     decode = f1.decode
-    peer_hdr_time = (lambda p: p.header.sessionTime) if "2019" in title else (lambda p: p.header.session_time)
-    player = [f1.decode(d).player_car_index for d, _, _ in work]
 
     def ours() -> None:
-        for d, key, _ in work:
+        for d, i, get, _ in work:
             p = decode(d)
             _ = p.session_time
-            _ = p[key]
+            _ = get(p, i)
 
-    def ours_numpy() -> None:
-        for d, key, _ in work:
+    def ours_header() -> None:
+        for d, _, _, _ in work:
             p = decode(d)
-            p.data["header"]["session_time"]
-            v = p.data
-            for k in key if isinstance(key, tuple) else (key,):
-                v = v[k]
+            _ = p.session_time
+
+    if peer_session_time == "sessionTime":  # f1-2019-telemetry's camelCase names
+
+        def peer() -> None:
+            for d, i, _, get in work:
+                p = peer_decode(d)
+                _ = p.header.sessionTime
+                _ = get(p, i)
+
+        def peer_header() -> None:
+            for d, _, _, _ in work:
+                p = peer_decode(d)
+                _ = p.header.sessionTime
+
+    else:
+
+        def peer() -> None:
+            for d, i, _, get in work:
+                p = peer_decode(d)
+                _ = p.header.session_time
+                _ = get(p, i)
+
+        def peer_header() -> None:
+            for d, _, _, _ in work:
+                p = peer_decode(d)
+                _ = p.header.session_time
 
     def ours_decode_only() -> None:
-        for d, _, _ in work:
+        for d, _, _, _ in work:
             decode(d)
 
-    def peer() -> None:
-        for (d, _, getter), i in zip(work, player, strict=True):
-            p = peer_decode(d)
-            peer_hdr_time(p)
-            getter(p, i)
-
     def peer_decode_only() -> None:
-        for d, _, _ in work:
+        for d, _, _, _ in work:
             peer_decode(d)
 
-    t_ours, t_peer = best(ours, repeat), best(peer, repeat)
-    t_np = best(ours_numpy, repeat)
-    t_od, t_pd = best(ours_decode_only, repeat), best(peer_decode_only, repeat)
+    def ours_numpy() -> None:  # the same two fields, through the numpy structured view
+        for d, i, get, _ in work:
+            p = decode(d)
+            _ = p.header["session_time"]
+            _ = get(NumpyPath(p.data), i)
+
+    t = best_interleaved(
+        {
+            "ours": ours,
+            "peer": peer,
+            "od": ours_decode_only,
+            "pd": peer_decode_only,
+            "oh": ours_header,
+            "ph": peer_header,
+            "np": ours_numpy,
+        },
+        repeat,
+    )
+    r_reads, r_dec = t["peer"] / t["ours"], t["pd"] / t["od"]
+
+    def ns(seconds: float) -> float:
+        return seconds / n * 1e9
+
+    def row(label: str, ours_s: float, peer_s: float) -> None:
+        r = peer_s / ours_s
+        verdict = "meets" if r >= TARGET else "below"
+        print(
+            f"  {label:24s}ours {ns(ours_s):6.0f} ns   peer {ns(peer_s):6.0f} ns   "
+            f"ratio {r:5.2f}x  ({verdict} {TARGET:g}x)"
+        )
+
     print(f"\n{title}: {len(datagrams)} datagrams x {loops} loops, best of {repeat}")
+    row("decode only", t["od"], t["pd"])
+    row("decode + 2 field reads", t["ours"], t["peer"])
     print(
-        f"  decode + 2 field reads  ours {t_ours / n * 1e9:7.0f} ns   peer {t_peer / n * 1e9:7.0f} ns   ratio {t_peer / t_ours:5.2f}x"
+        f"  the reads alone (by difference): header field ours {ns(t['oh'] - t['od']):4.0f} ns, "
+        f"peer {ns(t['ph'] - t['pd']):4.0f} ns; body field ours {ns(t['ours'] - t['oh']):4.0f} ns, "
+        f"peer {ns(t['peer'] - t['ph']):4.0f} ns"
     )
-    print(
-        f"  decode only             ours {t_od / n * 1e9:7.0f} ns   peer {t_pd / n * 1e9:7.0f} ns   ratio {t_pd / t_od:5.2f}x"
-    )
-    print(
-        f"  ours via numpy view     ours {t_np / n * 1e9:7.0f} ns   (peer decode + reads: ratio {t_peer / t_np:5.2f}x)"
-    )
-    return [("per-datagram " + title, t_peer / t_ours)]
+    print(f"  ours via numpy view     ours {ns(t['np']):6.0f} ns   (the same two reads as numpy scalars)")
+    return [(f"{title}: decode only", r_dec), (f"{title}: decode + 2 reads", r_reads)]
+
+
+class NumpyPath:
+    """Lets the body getters walk ``packet.data`` (numpy) with the key tuple they build."""
+
+    __slots__ = ("record",)
+
+    def __init__(self, record: np.void) -> None:
+        self.record = record
+
+    def __getitem__(self, key: Any) -> Any:
+        value = self.record
+        for part in key if isinstance(key, tuple) else (key,):
+            value = value[part]
+        return value
 
 
 def ctypes_leaves(value: Any, out: list) -> None:
@@ -239,7 +331,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--quick", action="store_true", help="fewer loops (smoke run)")
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu", help="thread CPU time (default) or wall time")
     args = ap.parse_args()
+    global CLOCK
+    CLOCK = time.thread_time if args.clock == "cpu" else time.perf_counter
+    print(f"clock: {'thread CPU time' if args.clock == 'cpu' else 'wall time'}")
     try:
         import f1.packets as p25
         import f1_2019_telemetry.packets as p19
@@ -254,14 +350,20 @@ def main() -> int:
     items25 = list(f1.read_capture(c25))
     d25 = [d for _, d in items25]
     loops = 200 if args.quick else 2000
-    ratios = per_datagram("F1 2019 vs f1-2019-telemetry", d19, p19.unpack_udp_packet, BODY_2019, loops, args.repeat)
+    ratios = per_datagram(
+        "F1 2019 vs f1-2019-telemetry", d19, p19.unpack_udp_packet, "sessionTime", BODY_2019, loops, args.repeat
+    )
     ratios += per_datagram(
-        "F1 25 vs f1-packets 2025.1.1", d25, p25.resolve, BODY_2025, 1 if args.quick else 2, args.repeat
+        "F1 25 vs f1-packets 2025.1.1", d25, p25.resolve, "session_time", BODY_2025, 1 if args.quick else 2, args.repeat
     )
     ratios += batch(items25, c25, args.repeat, args.quick)
-    print("\nsummary (peer time / our time; targets: per-datagram >= 3x, batch >= 30x)")
+    print("\nsummary (peer time / our time; targets: per-datagram >= 3x, batch >= 30x vs the same-output loop)")
     for name, r in ratios:
-        print(f"  {name:45s} {r:7.2f}x")
+        if name.startswith("batch") and "all-columns" not in name:
+            print(f"  {name:55s} {r:7.2f}x  (less output than ours: no target)")
+            continue
+        target = 30.0 if name.startswith("batch") else TARGET
+        print(f"  {name:55s} {r:7.2f}x  {'meets' if r >= target else 'below'} {target:g}x")
     return 0
 
 

@@ -219,3 +219,61 @@ def test_streaming_view_is_zero_copy_and_fast_reads_agree_with_numpy() -> None:
         pkt["no_such_field"]
     with pytest.raises(IndexError):
         pkt["car_motion_data", 22, "yaw"]
+
+
+@pytest.mark.parametrize("lay", LAYOUTS, ids=LAYOUT_IDS)
+def test_fast_table_agrees_with_the_checked_path(lay: f1.Layout) -> None:
+    """The byte-indexed table must accept exactly the datagrams the step-by-step checks accept."""
+    base = bytearray(f1.encode(f1.new_packet(lay.packet_format, lay.packet_id)))
+    pid_offset = f1.packet._TABLES[lay.packet_format].pid_offset
+    free = 6 if pid_offset == 5 else 5  # the byte next to the packet id that the id does not use
+    for value in range(256):  # session_uid's low byte (2019-2022) / packet_version (2023+)
+        raw = bytearray(base)
+        raw[free] = value
+        fast, checked = f1.decode(bytes(raw)), f1.packet._decode_checked(bytes(raw))
+        assert fast.ok and type(fast) is type(checked) is lay.cls
+    for size in (lay.size - 1, lay.size + 1):
+        raw = bytes(base[:size]) if size < lay.size else bytes(base) + b"\0"
+        assert f1.decode(raw).kind is f1.RejectionKind.WRONG_SIZE
+    wrong_high = bytearray(base)
+    wrong_high[1] ^= 0x01  # same low byte, another format
+    assert f1.decode(bytes(wrong_high)).kind is f1.RejectionKind.UNKNOWN_FORMAT
+    unknown_id = bytearray(base)
+    unknown_id[pid_offset] = 200
+    assert f1.decode(bytes(unknown_id)).kind is f1.RejectionKind.UNKNOWN_PACKET_ID
+
+
+def test_decode_makes_no_numpy_view_until_asked() -> None:
+    payload = bytearray(next(d for _, d in capture_items("f1-25-catalunya.pcap") if d[6] == 0))
+    pkt = f1.decode(payload)
+    assert not hasattr(pkt, "_data") and not hasattr(pkt, "_header")
+    assert pkt["car_motion_data", 2, "yaw"] == pkt.layout.readers["car_motion_data", 2, "yaw"](payload)[0]
+    assert not hasattr(pkt, "_data")  # struct reads leave numpy alone
+    header = pkt.header
+    assert not hasattr(pkt, "_data") and pkt.header is header
+    assert header.dtype == pkt.layout.header_dtype
+    assert np.shares_memory(header, np.frombuffer(payload, np.uint8))
+    assert header.tobytes() == bytes(payload[: header.dtype.itemsize])
+    assert pkt.data["header"].tobytes() == header.tobytes()
+    fresh = f1.decode(bytes(payload))
+    assert fresh.data["header"] == fresh.header  # header taken from an existing full view
+
+
+@pytest.mark.parametrize("lay", LAYOUTS, ids=LAYOUT_IDS)
+def test_every_scalar_leaf_read_agrees_with_numpy(lay: f1.Layout) -> None:
+    rng = np.random.default_rng(lay.size)
+    raw = bytearray(rng.integers(0, 256, lay.size, dtype=np.uint8).tobytes())
+    prefix = _header_prefix(lay.packet_format, lay.packet_id)
+    raw[: len(prefix)] = prefix
+    pkt = f1.decode(bytes(raw))
+    assert pkt.ok
+    for path, _ in _leaves(lay.dtype):
+        expected = pkt.data
+        for part in path:
+            expected = expected[part]
+        for _ in range(2):  # first read fills the reader cache, the second goes through it
+            got = pkt[path]
+            assert got == expected or (np.isnan(expected) and np.isnan(got)), path
+        assert path in lay.readers
+    container = ("car_motion_data", 0) if lay.packet_id == f1.PacketId.MOTION else "header"
+    assert isinstance(pkt[container], np.void) and container not in lay.readers
