@@ -155,37 +155,35 @@ class Renderer:
 
     @staticmethod
     def _clip(fw: np.ndarray, rt: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Slide vertices behind the near plane along the polyline to the plane; mask the rest."""
+        """Per polyline (rows of (K, M) arrays): slide vertices behind the near plane along the
+        polyline to the plane; mask the rest."""
         valid = fw > near
         fw, rt = fw.copy(), rt.copy()
         bad = ~valid
         nxt = np.zeros_like(valid)
-        nxt[:-1] = bad[:-1] & valid[1:]
+        nxt[:, :-1] = bad[:, :-1] & valid[:, 1:]
         prv = np.zeros_like(valid)
-        prv[1:] = bad[1:] & valid[:-1]
+        prv[:, 1:] = bad[:, 1:] & valid[:, :-1]
         for mask, step in ((nxt, 1), (prv, -1)):
-            i = np.nonzero(mask)[0]
+            k, i = np.nonzero(mask)
             if len(i):
                 j = i + step
-                w = (near - fw[i]) / (fw[j] - fw[i])
-                rt[i] = rt[i] + (rt[j] - rt[i]) * w
-                fw[i] = near
+                w = (near - fw[k, i]) / (fw[k, j] - fw[k, i])
+                rt[k, i] = rt[k, i] + (rt[k, j] - rt[k, i]) * w
+                fw[k, i] = near
         return fw, rt, valid | nxt | prv
 
     # ------------------------------------------------------------------ drawing
 
     def _strip(self, img: np.ndarray, a: str, b: str, colour, mask: np.ndarray | None = None) -> None:
         """Fill the ground strip between the window's polylines ``a`` and ``b`` (rows where ``mask``)."""
-        fa, ra, va = self._clip(self._fw[self._k[a]], self._rt[self._k[a]], _NEAR)
-        fb, rb, vb = self._clip(self._fw[self._k[b]], self._rt[self._k[b]], _NEAR)
-        ok = va & vb
+        ka, kb = self._k[a], self._k[b]
+        ok = self._valid[ka] & self._valid[kb]
         if mask is not None:
             ok &= mask
         if not ok.any():
             return
-        ua, _ = self._uv(fa, ra, 0.0)
-        ub, _ = self._uv(fb, rb, 0.0)
-        ua, ub = ua.astype(np.int32), ub.astype(np.int32)
+        ua, ub = self._ground_uv[ka], self._ground_uv[kb]
         # Runs of consecutive valid rows, cut in chunks so a strip that curls back can't self-overlap
         # (OpenCV fills with the even-odd rule).
         edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
@@ -217,11 +215,12 @@ class Renderer:
         col = self.colours
         self._camera(state)
         img = out if out is not None else np.empty((self.h, self.w, 3), np.uint8)
-        np.copyto(img, self._sky_img)
         horizon = self.cy + self.fx * math.tan(math.radians(self.cam.pitch_deg))
-        self._treeline(img, state.yaw, horizon)
         hz = int(max(0, min(self.h, math.floor(horizon))))
-        img[hz:] = col["grass"]
+        np.copyto(img[: hz + 1], self._sky_img[: hz + 1])  # memcpy of the sky rows only
+        if hz + 1 < self.h:  # cv2 fills far faster than numpy broadcasting a colour
+            cv2.rectangle(img, (0, hz + 1), (self.w - 1, self.h - 1), col["grass"], thickness=-1)
+        self._treeline(img, state.yaw, horizon)
 
         tr = self.track
         n = len(tr.centre)
@@ -230,6 +229,9 @@ class Renderer:
         d = self._stack[:, idx] - self.eye  # (K, M, 2)
         self._fw = d @ self.f
         self._rt = d @ self.r
+        # Every ground polyline clipped and projected once per frame (strips share edges).
+        fwc, rtc, self._valid = self._clip(self._fw, self._rt, _NEAR)
+        self._ground_uv = self._uv(fwc, rtc, 0.0)[0].astype(np.int32)
 
         # Ground layers (bottom to top).
         grav = self.gravel[idx]
@@ -278,9 +280,20 @@ class Renderer:
                 quads.append(np.stack([m - hw, m + hw, t + hw, t - hw], axis=1))
                 depths += [dg, dg - 0.001]
                 colours += [np.full(len(pi), self._cidx["post"]), np.full(len(pi), self._cidx["post_top"])]
-        q_all = np.concatenate(quads).astype(np.int32)
+        q_all = np.concatenate(quads)
         d_all = np.concatenate(depths)
         c_all = np.concatenate(colours).astype(int)
+        # Cull what cannot show: off-screen, or smaller than a pixel (far away in a small image).
+        lo, hi = q_all.min(axis=1), q_all.max(axis=1)
+        size = (hi - lo) / _SCALE
+        keep = (
+            (hi[:, 0] >= 0)
+            & (lo[:, 0] <= self.w * _SCALE)
+            & (hi[:, 1] >= 0)
+            & (lo[:, 1] <= self.h * _SCALE)
+            & (size[:, 0] * size[:, 1] >= 0.5)
+        )
+        q_all, d_all, c_all = q_all[keep].astype(np.int32), d_all[keep], c_all[keep]
         palette = self._palette_list
         for j in np.argsort(-d_all, kind="stable"):
             cv2.fillConvexPoly(img, q_all[j], palette[c_all[j]], lineType=cv2.LINE_8, shift=_SHIFT)
