@@ -115,9 +115,14 @@ class Renderer:
         self._k = {name: i for i, name in enumerate(self.lines)}
         self._stack = np.stack(list(self.lines.values()))
         cdist = self.cam.view_distance_m
-        self._offs = np.concatenate(
-            [np.arange(-8.0, 40.0, 1.0), np.arange(40.0, 120.0, 3.0), np.arange(120.0, cdist, 8.0)]
-        )
+        if self.w <= 400:  # the model-size fast path: far detail is sub-pixel, sample the track coarser
+            self._offs = np.concatenate(
+                [np.arange(-8.0, 40.0, 1.5), np.arange(40.0, 120.0, 4.0), np.arange(120.0, min(cdist, 320.0), 12.0)]
+            )
+        else:
+            self._offs = np.concatenate(
+                [np.arange(-8.0, 40.0, 1.0), np.arange(40.0, 120.0, 3.0), np.arange(120.0, cdist, 8.0)]
+            )
         self._offs_idx = np.round(self._offs / c.ds).astype(int)
         self._palette_list = list(self.colours.values())
         self._cidx = {name: i for i, name in enumerate(self.colours)}
