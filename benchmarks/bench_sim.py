@@ -32,6 +32,7 @@ def _lockstep(track: str, seconds: float, render: tuple[int, int] | None, frames
     if render:
         sim.render(*render)  # build the renderer outside the timing
     render_ms = []
+    c0 = time.process_time()
     t0 = time.perf_counter()
     while sim.time < seconds:
         st = sim.step(*ex.control(st), frames=frames_per_step)
@@ -40,7 +41,15 @@ def _lockstep(track: str, seconds: float, render: tuple[int, int] | None, frames
             sim.render(*render)
             render_ms.append((time.perf_counter() - r0) * 1e3)
     wall = time.perf_counter() - t0
-    out = {"sim_s": sim.time, "wall_s": wall, "x_realtime": sim.time / wall}
+    cpu = time.process_time() - c0
+    # CPU time too: on a shared machine the wall clock mostly measures the neighbours.
+    out = {
+        "sim_s": sim.time,
+        "wall_s": wall,
+        "x_realtime": sim.time / wall,
+        "cpu_s": cpu,
+        "x_realtime_cpu": sim.time / cpu,
+    }
     if render_ms:
         out["render_ms_p50"] = float(np.percentile(render_ms, 50))
         out["render_ms_p99"] = float(np.percentile(render_ms, 99))
@@ -103,15 +112,15 @@ def main() -> None:
     r_big = _render_times(args.track, (1280, 720))
     rt = _realtime(args.track, args.realtime_seconds)
     print(f"track {args.track}")
-    print(f"baseline  physics + expert, no rendering           : {base['x_realtime']:7.1f}× real time")
-    print(
-        f"lockstep  200×66 rendered every 60 Hz frame         : {every['x_realtime']:7.1f}× real time "
-        f"(target ≥ 10×; {every['x_realtime'] / base['x_realtime']:.2f} of baseline)"
-    )
-    print(
-        f"lockstep  3 frames per command, 200×66 per command  : {step3['x_realtime']:7.1f}× real time "
-        f"(target ≥ 10×; {step3['x_realtime'] / base['x_realtime']:.2f} of baseline)"
-    )
+    for name, r in (
+        ("baseline  physics + expert, no rendering          ", base),
+        ("lockstep  200×66 rendered every 60 Hz frame        ", every),
+        ("lockstep  3 frames per command, 200×66 per command ", step3),
+    ):
+        print(
+            f"{name}: {r['x_realtime']:6.1f}× real time by the wall clock, {r['x_realtime_cpu']:6.1f}× per CPU second "
+            f"({r['x_realtime_cpu'] / base['x_realtime_cpu']:.2f} of baseline; target ≥ 10×)"
+        )
     print(f"render    200×66   p50 {r_small['p50_ms']:.2f} ms  p99 {r_small['p99_ms']:.2f} ms")
     print(f"render    1280×720 p50 {r_big['p50_ms']:.2f} ms  p99 {r_big['p99_ms']:.2f} ms (budget 16.7 ms at 60 Hz)")
     print(
