@@ -197,7 +197,9 @@ class LiveStats:
     n_safe: int = 0
     boundary_failures: int = 0
     outside: bool = False
-    distance_m: float = 0.0
+    distance_m: float = 0.0  # odometer: path length driven, on or off the track
+    progress_m: float = 0.0  # distance made good along the track's centre line
+    _last_s: float | None = None
     max_speed: float = 0.0
     _last_pos: tuple | None = None
     _metrics: object | None = None
@@ -220,6 +222,13 @@ class LiveStats:
                 if out > 0 and not self.outside:
                     self.boundary_failures += 1
                 self.outside = out > 0
+                s_now = float(self.track.progress(np.array([pos]))[0])
+                if self._last_s is not None:
+                    ds = s_now - self._last_s
+                    length = self.track.length
+                    ds = ds - length if ds > length / 2 else ds + length if ds < -length / 2 else ds
+                    self.progress_m += ds
+                self._last_s = s_now
 
     def on_command(self, c) -> None:
         now = time.monotonic()
@@ -589,14 +598,14 @@ def _progress_rows(stats: LiveStats, args, elapsed: float) -> list[tuple[str, st
         cmd_rate = stats.rate(stats.commands, key=lambda x: x[0])
         pred_rate = stats.rate(stats.predictions)
         safe_recent = sum(1 for ts, safe in stats.commands if time.monotonic() - ts <= 2.0 and safe)
-        bf, dist = stats.boundary_failures, stats.distance_m
+        bf, dist, prog = stats.boundary_failures, stats.distance_m, stats.progress_m
     applied = list(stats.probe.applied_ms)[-600:] if stats.probe is not None else []
     lap = f"{(t.lap if t else 0)} / {args.laps}" + (f"  ({t.lap_distance:.0f} m into the lap)" if t else "")
     return [
         ("elapsed", f"{elapsed:.1f} s"),
         ("lap", lap),
         ("speed", f"{t.speed * 3.6:.0f} km/h" if t else "-"),
-        ("distance driven", f"{dist:.0f} m"),
+        ("distance", f"{prog:.0f} m along the track ({dist:.0f} m driven)"),
         ("boundary failures", str(bf)),
         ("loop rate", f"{pred_rate:.1f} predictions/s, {cmd_rate:.1f} commands/s ({safe_recent / 2:.1f}/s safe)"),
         (
@@ -633,7 +642,7 @@ def _report(outcome, stats: LiveStats, by_name, metrics_json: Path, args, wall_s
     summary = (metrics or {}).get("summary", metrics or {}) if isinstance(metrics, dict) else {}
     lines = [
         f"outcome: {outcome} after {wall_s:.1f} s wall time",
-        f"distance driven {stats.distance_m:.0f} m, top speed {stats.max_speed * 3.6:.0f} km/h, "
+        f"{stats.progress_m:.0f} m along the track ({stats.distance_m:.0f} m driven), top speed {stats.max_speed * 3.6:.0f} km/h, "
         f"boundary failures (live count) {stats.boundary_failures}",
         f"commands {stats.n_commands} ({stats.n_safe} safe); capture → command sent p50 {percentile(loop, 50):.1f} ms, "
         f"p99 {percentile(loop, 99):.1f} ms over {len(loop)} frames (paper: 61 ms; ratio "
@@ -666,6 +675,7 @@ def _report(outcome, stats: LiveStats, by_name, metrics_json: Path, args, wall_s
             "wall_s": wall_s,
             "checkpoint": str(args.checkpoint),
             "distance_m": stats.distance_m,
+            "progress_m": stats.progress_m,
             "max_speed_mps": stats.max_speed,
             "boundary_failures_live": stats.boundary_failures,
             "commands": stats.n_commands,

@@ -64,6 +64,10 @@ def test_controller_drives_a_lap_length_from_the_servers_predictions(tmp_path):
     # driven by predictions: most commands are not fail-safe ones, and each measured frame has a latency
     assert r["commands"] > 300 and r["safe_commands"] < 0.2 * r["commands"], r
     assert r["frames_measured"] > 300
-    # a lap-length segment: the simulator completed the lap, or the car covered a lap's distance
-    assert sim.get("laps_completed", 0) >= 1 or r["distance_m"] >= lap_m, (sim, r["distance_m"], lap_m)
+    # a lap-length segment ON the track: the simulator's distance made good along the centre line (its
+    # closed-loop metrics) covers a lap, and the car stayed near the racing line on average
+    summary = sim.get("summary", {})
+    progress = summary.get("distance_m", 0.0)
+    assert summary.get("laps_completed", 0) >= 1 or progress >= lap_m, (summary, lap_m)
+    assert summary["mean_raceline_distance_m"] < 6.5, summary  # the built-in circuit is 13 m wide
     assert r["capture_to_command_applied_ms"]["p50"] > 0
