@@ -124,3 +124,28 @@ def test_waypoint_models_answer_with_their_waypoints_and_the_fitted_curve():
     assert wp.shape == (engine.metadata.num_waypoints, 2) and len(resp["control_points"]) == 8
     np.testing.assert_allclose(np.array(resp["control_points"]), bezier.fit(wp, 7), atol=1e-6)
     assert len(resp["trajectory"]) == 5
+
+
+def test_jpeg_and_bgr_frames_are_served_like_raw_rgb():
+    import cv2
+
+    from protocol.frame_codec import encode_frame
+
+    engine = Engine(small_model("bezier_no3d"), "cpu", "eager", 1)
+    pipe = Pipeline(engine, settings(), ServerMetrics())
+    img = np.zeros((66, 200, 3), np.uint8)
+    img[:, :100] = (255, 0, 0)  # red left half (RGB)
+    got = []
+    for i in range(engine.context):
+        if i % 2:
+            ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+            assert ok
+            meta = FrameMeta(frame_id=i, capture_time_ns=i, width=200, height=66, encoding="jpeg")
+            payload = encode_frame(meta, buf.tobytes())
+        else:
+            meta = FrameMeta(frame_id=i, capture_time_ns=i, width=200, height=66, pixel_format="bgr8")
+            payload = encode_frame(meta, img[..., ::-1].copy())
+        pipe.step([Arrival("j", payload, 0)], lambda car, p: got.append(p))
+    assert len(got) == 1
+    expect = engine.predict_window(np.stack([img] * engine.context)[None])[0]
+    np.testing.assert_allclose(np.array(got[0].control_points), expect, atol=0.05 * (np.abs(expect).max() + 1))
