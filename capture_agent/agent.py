@@ -23,12 +23,33 @@ from protocol.clock import ClockSync
 from protocol.messages import Command, FrameMeta
 
 
+def set_process_priority(level: str) -> str:
+    """``high``: ask the OS to schedule the agent ahead of ordinary work (a game host runs it beside
+    a game that wants every core). Linux/macOS nice −10 (needs the right), Windows HIGH_PRIORITY_CLASS."""
+    if level != "high":
+        return "normal"
+    if sys.platform == "win32":
+        import ctypes
+
+        k32 = ctypes.windll.kernel32  # type: ignore[attr-defined]
+        ok = k32.SetPriorityClass(k32.GetCurrentProcess(), 0x80)
+        return "high" if ok else "normal (SetPriorityClass refused)"
+    import os
+
+    try:
+        os.nice(-10)
+        return "nice -10"
+    except OSError as exc:
+        return f"normal ({exc.strerror})"
+
+
 class Agent:
     def __init__(self, settings: AgentSettings, log: Callable[[str], None] | None = None):
         # Several threads share the GIL; the default 5 ms switch interval would let the telemetry
         # thread hold the capture loop for milliseconds. 0.5 ms keeps capture→publish tight.
         if sys.getswitchinterval() > settings.gil_switch_interval_s:
             sys.setswitchinterval(settings.gil_switch_interval_s)
+        self.priority = set_process_priority(settings.process_priority)
         self.settings = settings
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.clock = ClockSync()
@@ -126,7 +147,8 @@ class Agent:
         if self.source is None:
             self.stop_event.wait(timeout_s)
             return False
-        f = self.source.read(timeout_s)
+        slot = self.ring.reserve()  # the source shrinks straight into the ring (zero-copy insert)
+        f = self.source.read(timeout_s, out=slot)
         if f is None:
             return False
         s = self.settings
@@ -140,8 +162,12 @@ class Agent:
             height=h,
             encoding=s.encoding,
         )
+        in_place = f.image is slot
         t0 = time.perf_counter_ns()
-        self.ring.insert(f.image, meta.frame_id, meta.capture_time_ns, meta.session_time)
+        if in_place:
+            self.ring.commit(meta.frame_id, meta.capture_time_ns, meta.session_time)
+        else:  # a source that could not write into the slot
+            self.ring.insert(f.image, meta.frame_id, meta.capture_time_ns, meta.session_time)
         self.insert_ns.add(time.perf_counter_ns() - t0)
         if s.encoding == "jpeg":
             import cv2

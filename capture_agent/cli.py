@@ -49,6 +49,7 @@ def _agent_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steer-left-scale", type=float, help="steering calibration for left turns")
     p.add_argument("--steer-right-scale", type=float, help="steering calibration for right turns")
     p.add_argument("--status-interval", dest="status_interval_s", type=float, metavar="S", help="status line period")
+    p.add_argument("--priority", dest="process_priority", choices=["normal", "high"], help="process priority")
     p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     add_zenoh_arguments(p)
@@ -72,12 +73,13 @@ _PLAIN = (
     "record",
     "joystick",
     "status_interval_s",
+    "process_priority",
 )
 
 
 def settings_from_args(args: argparse.Namespace):
     """defaults < --config file < DEEPRACING_AGENT_* env < flags given on the command line."""
-    from capture_agent.config import load_settings, read_config_file
+    from capture_agent.config import load_settings
 
     overrides: dict[str, Any] = {k: getattr(args, k) for k in _PLAIN if getattr(args, k, None) is not None}
     if getattr(args, "no_udp", False):
@@ -88,11 +90,11 @@ def settings_from_args(args: argparse.Namespace):
         for k, v in (("left_scale", args.steer_left_scale), ("right_scale", args.steer_right_scale))
         if v is not None
     }
-    file_data = read_config_file(args.config) if args.config else {}
+    # nested tables: only the given keys; the settings sources deep-merge them over env and file
     if deadman:
-        overrides["deadman"] = {**file_data.get("deadman", {}), **deadman}
+        overrides["deadman"] = deadman
     if calib:
-        overrides["calibration"] = {**file_data.get("calibration", {}), **calib}
+        overrides["calibration"] = calib
     zenoh = {}
     if args.mode != "peer":
         zenoh["mode"] = args.mode
@@ -103,7 +105,7 @@ def settings_from_args(args: argparse.Namespace):
     if args.multicast_scouting:
         zenoh["multicast_scouting"] = True
     if zenoh:
-        overrides["zenoh"] = {**file_data.get("zenoh", {}), **zenoh}
+        overrides["zenoh"] = zenoh
     return load_settings(args.config, overrides)
 
 
@@ -125,7 +127,7 @@ def _run_agent(settings, seconds: float | None, max_frames: int | None) -> int:
             f"agent car {settings.car}: {src}; {udp}"
             + (f"; capture {settings.replay_capture}" if settings.replay_capture else "")
             + (f"; recording {settings.record}" if settings.record else "")
-            + f"; joystick {settings.joystick}"
+            + f"; joystick {settings.joystick}; priority {agent.priority}"
         )
         agent.run(seconds=seconds, max_frames=max_frames)
     finally:

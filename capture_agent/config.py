@@ -60,6 +60,9 @@ class AgentSettings(BaseSettings):
 
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     status_interval_s: float = Field(default=5.0, ge=0.0, description="0: no status line")
+    process_priority: Literal["normal", "high"] = Field(
+        default="normal", description="high: nice −10 / HIGH_PRIORITY_CLASS"
+    )
     gil_switch_interval_s: float = Field(
         default=0.0005, gt=0.0, le=0.1, description="sys.setswitchinterval for the agent"
     )

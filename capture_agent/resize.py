@@ -160,8 +160,13 @@ class FrameProcessor:
 
             small = self._resizer(img)
             code = cv2.COLOR_BGRA2RGB if small.shape[2] == 4 else cv2.COLOR_BGR2RGB
-            return cv2.cvtColor(small, code, dst=out)
-        return self._resizer(img, out)
+            res = cv2.cvtColor(small, code, dst=out)
+        else:
+            res = self._resizer(img, out)
+        if out is not None and res is not out:  # OpenCV reallocated (shape/type mismatch): honour ``out``
+            np.copyto(out, res)
+            return out
+        return res
 
     def describe(self) -> str:
         return self._resizer.describe() if self._resizer else f"→ {self.dst_size[0]}x{self.dst_size[1]}"

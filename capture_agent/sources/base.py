@@ -13,7 +13,7 @@ from capture_agent.resize import FrameProcessor
 
 @dataclass(slots=True)
 class CapturedFrame:
-    image: np.ndarray  # target-size RGB uint8, owned by the receiver
+    image: np.ndarray  # target-size RGB uint8: ``out`` if the caller gave one, else a fresh array
     capture_time_ns: int  # agent monotonic clock when the grab started
     source_index: int  # the source's own frame number (sim frame counter, video frame, file index)
     source_time: float | None = None  # the source's own clock if it has one (sim time)
@@ -48,7 +48,8 @@ class FrameSource(ABC):
             time.sleep(left / 1e9)
 
     @abstractmethod
-    def read(self, timeout_s: float = 1.0) -> CapturedFrame | None: ...
+    def read(self, timeout_s: float = 1.0, out: np.ndarray | None = None) -> CapturedFrame | None:
+        """The next frame (written into ``out`` when given, e.g. a ring-buffer slot), None on timeout."""
 
     def describe(self) -> str:
         return f"{self.name} ({self.processor.describe()})"

@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from capture_agent.resize import FrameProcessor
 from capture_agent.sources.base import CapturedFrame, FrameSource
 from protocol.errors import UsageError
@@ -29,7 +31,7 @@ class VideoSource(FrameSource):
         self.loop = loop
         self._index = 0
 
-    def read(self, timeout_s: float = 1.0) -> CapturedFrame | None:
+    def read(self, timeout_s: float = 1.0, out: np.ndarray | None = None) -> CapturedFrame | None:
         if self.eof:
             return None
         deadline = time.monotonic_ns() + int(timeout_s * 1e9)
@@ -48,7 +50,7 @@ class VideoSource(FrameSource):
             return None
         t = time.monotonic_ns()
         self._index += 1
-        return CapturedFrame(self.processor(bgr, bgr=True), t, self._index)
+        return CapturedFrame(self.processor(bgr, out, bgr=True), t, self._index)
 
     def close(self) -> None:
         self._cap.release()
@@ -68,7 +70,7 @@ class ImageFolderSource(FrameSource):
         self.loop = loop
         self._index = 0
 
-    def read(self, timeout_s: float = 1.0) -> CapturedFrame | None:
+    def read(self, timeout_s: float = 1.0, out: np.ndarray | None = None) -> CapturedFrame | None:
         import cv2
 
         if self.eof:
@@ -90,4 +92,4 @@ class ImageFolderSource(FrameSource):
         if bgr is None:
             self.skipped += 1
             return None
-        return CapturedFrame(self.processor(bgr, bgr=True), t, self._index)
+        return CapturedFrame(self.processor(bgr, out, bgr=True), t, self._index)

@@ -91,7 +91,7 @@ class ScreenSource(FrameSource):
             self.name = "screen/mss"
         self._index = 0
 
-    def read(self, timeout_s: float = 1.0) -> CapturedFrame | None:
+    def read(self, timeout_s: float = 1.0, out: np.ndarray | None = None) -> CapturedFrame | None:
         deadline = time.monotonic_ns() + int(timeout_s * 1e9)
         while True:
             now = time.monotonic_ns()
@@ -105,10 +105,10 @@ class ScreenSource(FrameSource):
             img = self._dxcam.grab()
             if img is None:  # no new frame since the last grab
                 return None
-            small = self.processor(img)
+            small = self.processor(img, out)
         else:
             shot = self._mss.grab(self._region)
-            small = self.processor(np.asarray(shot), bgr=True)  # BGRA
+            small = self.processor(np.asarray(shot), out, bgr=True)  # BGRA
         self._index += 1
         return CapturedFrame(small, t, self._index)
 

@@ -54,7 +54,7 @@ class SimScreenSource(FrameSource):
                 f"no simulator screen {screen_name(self.instance)!r}: is `deepracing sim --screen {self.instance}` running?"
             )
 
-    def read(self, timeout_s: float = 1.0) -> CapturedFrame | None:
+    def read(self, timeout_s: float = 1.0, out: np.ndarray | None = None) -> CapturedFrame | None:
         deadline = time.monotonic() + timeout_s
         if not self._open(deadline):
             return None
@@ -64,7 +64,7 @@ class SimScreenSource(FrameSource):
             if counter != self._last_counter:
                 now = time.monotonic_ns()
                 if self._due(now):
-                    frame = self._grab(now)
+                    frame = self._grab(now, out)
                     if frame is not None:
                         if self._last_counter and frame.source_index > self._last_counter + 1:
                             self.skipped += frame.source_index - self._last_counter - 1
@@ -76,7 +76,7 @@ class SimScreenSource(FrameSource):
                 return None
             time.sleep(self.poll_s)
 
-    def _grab(self, now_ns: int) -> CapturedFrame | None:
+    def _grab(self, now_ns: int, out: np.ndarray | None) -> CapturedFrame | None:
         buf = self._buf
         header = getattr(buf, "_header", None)
         pixels = getattr(buf, "_pixels", None)
@@ -87,7 +87,7 @@ class SimScreenSource(FrameSource):
                     continue
                 counter = int(header["frame_counter"])
                 sim_time = float(header["sim_time"])
-                small = self.processor(pixels)  # reads shared memory directly
+                small = self.processor(pixels, out)  # reads shared memory directly
                 if int(header["seq"]) == s0:
                     return CapturedFrame(small, now_ns, counter, sim_time)
                 self.torn_retries += 1
@@ -96,7 +96,7 @@ class SimScreenSource(FrameSource):
         shot = buf.read(out=self._full)
         if shot is None:
             return None
-        return CapturedFrame(self.processor(shot.image), now_ns, shot.frame_counter, shot.sim_time)
+        return CapturedFrame(self.processor(shot.image, out), now_ns, shot.frame_counter, shot.sim_time)
 
     def close(self) -> None:
         if self._buf is not None:

@@ -177,8 +177,15 @@ def main(argv: list[str] | None = None) -> int:
     priority = "normal" if args.normal_priority else raise_priority()
     total = 0
     first = last = None
+    stop = threading.Event()
+    import signal
+
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     for _ in range(args.loops):
-        n, sent = send_capture(data, args.host, args.port, args.speed)
+        if stop.is_set():
+            break
+        n, sent = send_capture(data, args.host, args.port, args.speed, stop)
         total += n
         if sent:
             first = sent[0] if first is None else first
