@@ -16,7 +16,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from protocol.errors import UsageError
-from protocol.zenoh_config import ZenohSettings
+from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 _CONFIG_FILE: ContextVar[Path | None] = ContextVar("deepracing_server_config_file", default=None)
@@ -57,7 +57,10 @@ class ServerSettings(BaseSettings):
     http_port: int = Field(default=8080, ge=0, le=65535, description="0 = any free port")
     token: str | None = Field(default=None, description="bearer token for /v1/* and /metrics")
     max_body_bytes: int = Field(default=8 * 1024 * 1024, ge=1024)
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    zenoh: ZenohSettings = Field(
+        default_factory=lambda: ZenohSettings(listen=[DEFAULT_ENDPOINT]),
+        description="default: peer listening on tcp/127.0.0.1:7447, the endpoint agents and controllers connect to",
+    )
 
     @field_validator("device")
     @classmethod

@@ -71,7 +71,16 @@ class InferenceService:
             )
             self.http.start()
         if session is None:
-            session = zenoh.open(zenoh.Config.from_json5(self.settings.zenoh.to_json5()))
+            try:
+                session = zenoh.open(zenoh.Config.from_json5(self.settings.zenoh.to_json5()))
+            except Exception as exc:  # e.g. the listen port is taken, or nothing listens at --connect in client mode
+                from protocol.errors import UsageError
+
+                z = self.settings.zenoh
+                raise UsageError(
+                    f"cannot open the Zenoh session (mode {z.mode}, listen {z.listen or '-'}, connect "
+                    f"{z.connect or '-'}): {exc}"
+                ) from exc
             self._owns_session = True
         self.session = session
         self.node = ZenohNode(self.pipeline, session, self.settings.name)
