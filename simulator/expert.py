@@ -170,17 +170,18 @@ def drive(sim: Simulator, expert: ExpertDriver, frames: int) -> SimState:
 
 
 def drive_laps(sim: Simulator, expert: ExpertDriver, laps: int, max_time_s: float | None = None):
-    """Let the expert drive until ``laps`` more laps are complete (or ``max_time_s`` simulated
-    seconds pass); returns the ClosedLoopMetrics of the drive (without rendering)."""
+    """Let the expert drive ``laps`` laps of progress from where the car is (or until ``max_time_s``
+    simulated seconds pass); returns the ClosedLoopMetrics of the drive (without rendering)."""
     from simulator.metrics import ClosedLoopMetrics
 
     vc = sim.config.vehicle
     metrics = ClosedLoopMetrics(sim.track, vc.length_m, vc.width_m)
-    target = len(sim.lap_times) + laps
     limit = sim.time + (max_time_s if max_time_s is not None else 300.0 * laps)
     st = sim.state
+    # Laps by progress from here (as the metrics count them), wherever the car starts.
+    goal = st.total_distance + laps * sim.track.length
     metrics.update(st.time, st.xz, yaw=st.yaw)
-    while len(sim.lap_times) < target and sim.time < limit:
+    while st.total_distance < goal and sim.time < limit:
         st = sim.step(*expert.control(st))
         metrics.update(st.time, st.xz, yaw=st.yaw)
     return metrics

@@ -71,3 +71,14 @@ def test_recovers_from_perturbed_starts():
         end = float(sim.track.raceline_distance(sim.state.xz[None])[0])
         assert end < 0.6, (start, end)
         assert sum(lap.boundary_failures for lap in m.laps()) == 0
+
+
+def test_drive_laps_from_mid_track():
+    sim = Simulator()
+    sim.reset(progress=1500.0, speed=40.0)
+    m = drive_laps(sim, ExpertDriver(sim.track, sim.config.vehicle), 1)
+    done = [lap for lap in m.laps() if lap.completed]
+    assert len(done) == 1 and done[0].boundary_failures == 0
+    # the simulator's own lap counter (the game's) changes at the start line: one crossing, after
+    # the partial lap from 1500 m
+    assert len(sim.lap_times) == 1 and sim.lap_times[0] < 0.8 * done[0].lap_time_s
