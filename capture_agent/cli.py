@@ -241,6 +241,10 @@ def cmd_latency_ramp(args: argparse.Namespace) -> int:
     if args.joystick == "none":
         raise UsageError("the ramp test needs a joystick backend: --joystick sim:INSTANCE | vjoy | vigem | uinput")
     backend = open_backend(args.joystick)
+    if args.inject_delay_ms:
+        from capture_agent.latency import DelayedBackend
+
+        backend = DelayedBackend(backend, args.inject_delay_ms)
     recorder = SteerRecorder()
     pipeline = TelemetryPipeline()
     pipeline.packet_listeners.append(recorder.on_packet)
@@ -340,6 +344,7 @@ def register(subparsers) -> None:
     ramp.add_argument("--rate", type=float, default=1.0, help="steering ramp rate (full scale per second)")
     ramp.add_argument("--amplitude", type=float, default=0.8)
     ramp.add_argument("--repeats", type=int, default=4)
+    ramp.add_argument("--inject-delay-ms", type=float, default=0.0, help="add a known lag (checks the test itself)")
     ramp.add_argument("--json", type=Path, help="write the report here")
     ramp.set_defaults(func=cmd_latency_ramp)
     clock = lsub.add_parser("clock", help="clock-sync report (slope, intercept, r², residuals)")

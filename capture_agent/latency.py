@@ -70,6 +70,50 @@ class SteerRecorder:
             return np.array(self.t, np.int64), np.array(self.steer, np.float64)
 
 
+class DelayedBackend(JoystickBackend):
+    """Apply every write ``delay_ms`` later (a known injected lag for checking the ramp test)."""
+
+    name = "delayed"
+
+    def __init__(self, backend: JoystickBackend, delay_ms: float):
+        import collections
+
+        self.backend, self.delay_ns = backend, int(delay_ms * 1e6)
+        self._queue: collections.deque = collections.deque()
+        self._cv = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="delayed-joystick", daemon=True)
+        self._thread.start()
+
+    def apply(self, steer: float, throttle: float, brake: float, new_step: bool = True) -> None:
+        with self._cv:
+            self._queue.append((time.monotonic_ns() + self.delay_ns, steer, throttle, brake, new_step))
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._queue and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                due, *args = self._queue[0]
+            left = due - time.monotonic_ns()
+            if left > 0:
+                time.sleep(left / 1e9)
+                continue
+            with self._cv:
+                self._queue.popleft()
+            self.backend.apply(*args)
+
+    def close(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout=2)
+        self.backend.close()
+
+
 def _hold(backend: JoystickBackend, steer: float, seconds: float, period_s: float) -> None:
     end = time.monotonic() + seconds
     while time.monotonic() < end:

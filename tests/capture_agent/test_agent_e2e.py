@@ -172,3 +172,27 @@ def test_agent_bad_flags_are_one_line_errors(tmp_path: Path) -> None:
         )
         assert out.returncode == 2, (args, out.stderr)
         assert msg in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+@needs_capture
+def test_record_command_with_a_replayed_capture(tmp_path: Path) -> None:
+    """`deepracing record FILE --replay-capture PCAP`: every timed datagram of the capture lands in the file."""
+    from capture_agent.telemetry.replay import load_capture
+
+    out = tmp_path / "rec.mcap"
+    zport = free_port()
+    proc = subprocess.run(
+        [PYTHON, "-m", "launcher.main", "record", str(out), "--frame-source", "none", "--no-udp",
+         "--replay-capture", str(CATALUNYA), "--replay-speed", "0", "--seconds", "3", "--car", "pcap",
+         "--listen", f"tcp/127.0.0.1:{zport}", "--status-interval", "0"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    rec = open_recording(out)
+    assert rec.complete and rec.car_id == "pcap"
+    expected = [p for _, p in load_capture(CATALUNYA)]
+    got = [p for _, p in rec.datagrams()]
+    assert got == expected
+    tel = list(rec.telemetry())
+    assert len(tel) > 300 and all(t.session_uid == 2983502498301918958 for t in tel)
+    assert all(abs(t.speed) < 150 for t in tel)

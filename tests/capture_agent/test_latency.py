@@ -91,3 +91,35 @@ def test_ramp_test_reports_the_injected_lag(lag_ms: float) -> None:
     for r in report.repeats:  # one repeat may suffer a scheduling stall on a loaded box; the median may not
         assert r.lag_ms == pytest.approx(lag_ms, abs=25.0)
         assert r.gain == pytest.approx(1.0, abs=0.1) and r.r2 > 0.98
+
+
+def test_ramp_cli_against_the_real_simulator_with_an_injected_lag(tmp_path) -> None:
+    """`deepracing latency ramp` → the simulator's joystick → its UDP telemetry, with 30 ms injected."""
+    import json
+    import socket
+
+    from ca_helpers import free_port
+
+    inst = uuid.uuid4().hex[:10]
+    port = free_port(socket.SOCK_DGRAM)
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "launcher.main", "sim", "--driver", "joystick", "--joystick", inst,
+         "--udp", f"127.0.0.1:{port}", "--max-time", "60", "--no-progress"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    out_json = tmp_path / "ramp.json"
+    try:
+        out = subprocess.run(
+            [sys.executable, "-m", "launcher.main", "latency", "ramp", "--joystick", f"sim:{inst}",
+             "--udp-host", "127.0.0.1", "--udp-port", str(port), "--repeats", "4", "--inject-delay-ms", "30",
+             "--json", str(out_json)],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    finally:
+        sim.kill()
+        sim.wait(10)
+    assert out.returncode == 0, out.stderr + out.stdout
+    report = json.loads(out_json.read_text())
+    assert len(report["repeats"]) == 4
+    assert report["lag_ms"] == pytest.approx(30.0, abs=5.0), report
+    assert "joystick → telemetry lag" in out.stdout
