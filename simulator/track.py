@@ -203,27 +203,33 @@ def line_from_points(
     """A racing line from recorded points, pushed inside the limits less ``margin`` where it strays
     (the game's lines ride the kerbs) and then lightly smoothed; returns the line and the largest
     push (m)."""
-    line = ClosedCurve(points, smoothing=smoothing)
-    _, lat, idx = centre.project(line.xy)
-    hi = w_left[idx] - margin
-    lo = -w_right[idx] + margin
-    shift = np.clip(lat, np.minimum(lo, hi), np.maximum(lo, hi)) - lat
-    worst = float(np.abs(shift).max())
-    if worst <= 1e-6:
-        return line, 0.0
-    # Spread each push over ±40 m so the pushed line stays smooth, never pushing less than needed.
     from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
-    k = max(1, round(40.0 / line.ds))
-    kernel = np.hanning(2 * k + 1)
-    kernel /= kernel.sum()
-    pos = maximum_filter1d(np.maximum(shift, 0.0), size=k, mode="wrap")
-    neg = minimum_filter1d(np.minimum(shift, 0.0), size=k, mode="wrap")
-    pos = np.convolve(np.concatenate([pos[-k:], pos, pos[:k]]), kernel, mode="valid")
-    neg = np.convolve(np.concatenate([neg[-k:], neg, neg[:k]]), kernel, mode="valid")
-    push = np.maximum(pos, np.maximum(shift, 0.0)) + np.minimum(neg, np.minimum(shift, 0.0))
-    pts = line.xy + centre.normal[idx] * push[:, None]
-    return ClosedCurve(pts, ds=1.0, smoothing=0.002), worst
+    line = ClosedCurve(points, smoothing=smoothing)
+    first = 0.0
+    for it in range(4):  # push, smooth, check again (the smoothing may give back a few cm)
+        _, lat, idx = centre.project(line.xy)
+        hi = w_left[idx] - margin
+        lo = -w_right[idx] + margin
+        shift = np.clip(lat, np.minimum(lo, hi), np.maximum(lo, hi)) - lat
+        worst = float(np.abs(shift).max())
+        if it == 0:
+            first = worst
+        if worst <= 0.01:
+            break
+        # Spread each push over ±40 m so the pushed line stays smooth, never pushing less than needed
+        # (plus 5 cm so the smoothing does not take it back).
+        shift = np.where(shift > 0, shift + 0.05, np.where(shift < 0, shift - 0.05, 0.0))
+        k = max(1, round(40.0 / line.ds))
+        kernel = np.hanning(2 * k + 1)
+        kernel /= kernel.sum()
+        pos = maximum_filter1d(np.maximum(shift, 0.0), size=k, mode="wrap")
+        neg = minimum_filter1d(np.minimum(shift, 0.0), size=k, mode="wrap")
+        pos = np.convolve(np.concatenate([pos[-k:], pos, pos[:k]]), kernel, mode="valid")
+        neg = np.convolve(np.concatenate([neg[-k:], neg, neg[:k]]), kernel, mode="valid")
+        push = np.maximum(pos, np.maximum(shift, 0.0)) + np.minimum(neg, np.minimum(shift, 0.0))
+        line = ClosedCurve(line.xy + centre.normal[idx] * push[:, None], ds=1.0, smoothing=0.002)
+    return line, first
 
 
 # ---------------------------------------------------------------------------------------- loaders
