@@ -90,7 +90,9 @@ class Agent:
             self.publisher = AgentPublisher(s.zenoh, s.car)
             from capture_agent.telemetry.pipeline import TelemetryPipeline
 
-            self.pipeline = TelemetryPipeline(s.car, self.clock, self.publisher, self.recorder, s.publish_raw).start()
+            self.pipeline = TelemetryPipeline(
+                s.car, self.clock, self.publisher, self.recorder, s.publish_raw, all_cars=s.all_cars
+            ).start()
             if s.udp_port is not None:
                 from capture_agent.telemetry.udp import UdpListener
 

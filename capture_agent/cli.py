@@ -42,6 +42,7 @@ def _agent_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-udp", action="store_true", help="do not listen for UDP telemetry")
     p.add_argument("--replay-capture", type=Path, metavar="PCAP", help="feed a pcap/pcapng capture as telemetry")
     p.add_argument("--replay-speed", type=float, help="capture speed: 1 real time (default), 0 as fast as possible")
+    p.add_argument("--all-cars", action="store_true", default=None, help="publish every car's pose too")
     p.add_argument("--record", type=Path, metavar="FILE", help="record the session to an MCAP file")
     p.add_argument("--joystick", metavar="SPEC", help="none | sim:INSTANCE | vjoy[:ID] | vigem | uinput (default none)")
     p.add_argument("--deadman-ms", type=float, help="no command for this long → safe output (default 200)")
@@ -74,6 +75,7 @@ _PLAIN = (
     "joystick",
     "status_interval_s",
     "process_priority",
+    "all_cars",
 )
 
 

@@ -48,6 +48,9 @@ class AgentSettings(BaseSettings):
     )
     replay_speed: float = Field(default=1.0, ge=0.0, description="1 = real time, 0 = as fast as possible")
     publish_raw: bool = Field(default=True, description="publish raw datagrams on keys.telemetry_raw")
+    all_cars: bool = Field(
+        default=False, description="also publish every car's pose as keys.telemetry('<car>-<index>')"
+    )
 
     record: Path | None = Field(default=None, description="record the session to this MCAP file")
     record_queue: int = Field(default=16384, ge=16)

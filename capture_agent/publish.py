@@ -56,7 +56,13 @@ class AgentPublisher:
         self.frames += 1
 
     def telemetry(self, t: Telemetry) -> None:
-        self._tel.put(t.to_bytes())
+        """The player car on keys.telemetry(car); other cars (``<car>-<index>``) on their own keys."""
+        if t.car_id == self.car:
+            self._tel.put(t.to_bytes())
+        else:
+            self.session.put(
+                keys.telemetry(t.car_id), t.to_bytes(), congestion_control=self._zenoh.CongestionControl.DROP
+            )
         self.telemetry_count += 1
 
     def raw(self, receive_time_ns: int, payload: bytes) -> None:

@@ -154,3 +154,31 @@ def test_clock_sync_on_real_capture_5s() -> None:
 def test_clock_sync_on_real_capture_20s() -> None:
     rep, listener, result = _clock_on_capture(20.0)
     _check_clock(rep, listener, result, 20.0)
+
+
+@needs_capture
+def test_all_cars_telemetry_from_real_motion_packets() -> None:
+    raws, tels = [], []
+
+    class Out:
+        def raw(self, t, p):
+            raws.append(p)
+
+        def telemetry(self, tel):
+            tels.append(tel)
+
+    pipe = TelemetryPipeline("7", output=Out(), all_cars=True)
+    data = load_capture(CATALUNYA, 3)
+    for k, (_, p) in enumerate(data):
+        pipe.process(1000 + k, p)
+    motions = pipe.by_packet[f1.PacketId.MOTION]
+    assert motions > 20 and len(raws) == len(data)
+    others = [t for t in tels if t.car_id != "7"]
+    ids = {t.car_id for t in others}
+    assert len(ids) >= 10 and all(i.startswith("7-") for i in ids)
+    assert len(others) >= 10 * motions
+    player = [t for t in tels if t.car_id == "7"]
+    assert len(player) == pipe.telemetry_count == motions
+    idx = f1.decode(data[0][1]).player_car_index
+    mine = [t for t in others if t.car_id == f"7-{idx:02d}"]
+    assert mine and mine[-1].position == player[-1].position
