@@ -124,7 +124,7 @@ class ClockSync:
     def __init__(
         self,
         window_s: float = 60.0,
-        max_points: int = 4096,
+        max_points: int = 1024,
         refit_every: int = 16,
         mad_k: float = 4.0,
         jump_s: float = 0.5,
