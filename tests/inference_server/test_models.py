@@ -139,3 +139,21 @@ def test_load_checkpoint_errors(tmp_path):
 def test_unknown_configuration():
     with pytest.raises(ValueError, match="unknown model configuration"):
         default_metadata("resnet")
+
+
+def test_shipped_checkpoint_loads_and_predicts():
+    from pathlib import Path
+
+    shipped = sorted((Path(__file__).resolve().parents[2] / "inference_server" / "checkpoints").glob("*.pt"))
+    if not shipped:
+        pytest.skip("no shipped checkpoint in inference_server/checkpoints")
+    for path in shipped:
+        assert path.stat().st_size < 8 * 1024 * 1024, f"{path.name} is not small"
+        model = load_checkpoint(path)
+        md = model.metadata
+        assert md.output == "bezier" and md.bezier_order is not None
+        assert all(p.dtype == torch.float32 for p in model.parameters())
+        frames = torch.randint(0, 256, (1, md.context_length, md.image_height, md.image_width, 3), dtype=torch.uint8)
+        with torch.no_grad():
+            cp = model(model.normalise(frames))
+        assert cp.shape == (1, md.bezier_order + 1, 2) and torch.isfinite(cp).all()
