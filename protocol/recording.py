@@ -434,27 +434,45 @@ class Recording:
 
     def encoded_frames(self) -> Iterator[tuple[FrameMeta, bytes]]:
         """(meta, the stored bytes: raw pixels or JPEG) without decoding the image."""
+        for kind, _t, value in self.events(("frame",)):
+            if kind == "frame":
+                yield value
+
+    def events(
+        self, kinds: tuple[str, ...] = ("frame", "datagram", "telemetry", "command")
+    ) -> Iterator[tuple[str, int, Any]]:
+        """Everything in file order as (kind, log_time_ns, value): ``frame`` → (FrameMeta, bytes),
+        ``datagram`` → payload bytes, ``telemetry`` → Telemetry, ``command`` → Command."""
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
         from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
+        wanted: list[str] = []
+        if "frame" in kinds:
+            wanted += ["frame", "frame/meta", "frame/raw", "frame/jpeg"]
+        if "datagram" in kinds:
+            wanted.append(_DATAGRAM)
+        wanted += [k for k in (_TELEMETRY, _COMMAND) if k in kinds]
+        dgram = _datagram_class()
         pending: FrameMeta | None = None
-        for m in self.messages(("frame", "frame/meta", "frame/raw", "frame/jpeg")):
-            if m.channel == "frame/meta":
+        for m in self.messages(tuple(wanted)):
+            ch = m.channel
+            if ch == "frame/meta":
                 pending = FrameMeta.model_validate_json(m.data)
-                continue
-            if m.schema_name == "foxglove.CompressedImage":
-                img = CompressedImage.FromString(m.data)
-                data = img.data
-            else:
-                img = RawImage.FromString(m.data)
-                data = img.data
-            t = img.timestamp.seconds * 1_000_000_000 + img.timestamp.nanos
-            if pending is not None and pending.capture_time_ns == t:
-                meta = pending
-            else:  # no meta record (a file written by another tool): rebuild what the image says
-                meta = _meta_from_image(img, m, self.car_id, t)
-            pending = None
-            yield meta, bytes(data)
+            elif ch.startswith("frame"):
+                img = (CompressedImage if m.schema_name == "foxglove.CompressedImage" else RawImage).FromString(m.data)
+                t = img.timestamp.seconds * 1_000_000_000 + img.timestamp.nanos
+                if pending is not None and pending.capture_time_ns == t:
+                    meta = pending
+                else:  # no meta record (a file written by another tool): rebuild what the image says
+                    meta = _meta_from_image(img, m, self.car_id, t)
+                pending = None
+                yield "frame", m.log_time_ns, (meta, bytes(img.data))
+            elif ch == _DATAGRAM:
+                yield "datagram", m.log_time_ns, bytes(dgram.FromString(m.data).payload)
+            elif ch == _TELEMETRY:
+                yield "telemetry", m.log_time_ns, Telemetry.model_validate_json(m.data)
+            elif ch == _COMMAND:
+                yield "command", m.log_time_ns, Command.model_validate_json(m.data)
 
     def datagrams(self) -> Iterator[tuple[int, bytes]]:
         """(receive_time_ns, raw game datagram) in receive order."""
