@@ -79,6 +79,7 @@ def register(subparsers) -> None:
     p.add_argument("--dropout", type=float, default=0.0)
     p.add_argument("--model-id", default=None)
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--init", type=Path, default=None, help="fine-tune from this checkpoint's weights (fresh schedule)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
 
@@ -143,7 +144,7 @@ def _train(args) -> int:
         mirror=args.mirror, jitter=args.jitter, max_steps=args.max_steps, train_limit=args.train_limit,
         val_limit=args.val_limit, resume=args.resume, order=args.order, hidden_size=args.hidden_size,
         extra_calls=args.extra_calls, conv3d_width=args.conv3d_width, num_waypoints=args.num_waypoints,
-        dropout=args.dropout, model_id=args.model_id, progress=not args.no_progress,
+        dropout=args.dropout, model_id=args.model_id, init=args.init, progress=not args.no_progress,
     )  # fmt: skip
     summary = train(cfg)
     summary.pop("history", None)

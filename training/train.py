@@ -59,6 +59,7 @@ class TrainConfig(BaseModel):
     train_limit: int = Field(default=0, ge=0, description="use at most this many training windows per epoch")
     val_limit: int = Field(default=2000, ge=0, description="validate on at most this many windows (0 = all)")
     resume: bool = False
+    init: Path | None = Field(default=None, description="start from these weights (and their metadata), fresh schedule")
     order: int | None = Field(default=None, ge=1, description="Bézier order (default the metadata's)")
     hidden_size: int | None = Field(default=None, ge=1)
     extra_calls: int | None = Field(default=None, ge=1)
@@ -261,6 +262,14 @@ def train(cfg: TrainConfig) -> dict:
             raise UsageError(f"--resume: no {last_path} to resume from")
         state = torch.load(last_path, map_location="cpu", weights_only=True)
         metadata = ModelMetadata.model_validate(json.loads(state["metadata"]))
+    elif cfg.init is not None:
+        if not Path(cfg.init).is_file():
+            raise UsageError(f"--init: no checkpoint at {cfg.init}")
+        init = torch.load(cfg.init, map_location="cpu", weights_only=True)
+        metadata = ModelMetadata.model_validate(json.loads(init["metadata"]))
+        if cfg.model_id:
+            metadata = metadata.model_copy(update={"model_id": cfg.model_id})
+        state_init = {k: (v.float() if v.is_floating_point() else v) for k, v in init["state_dict"].items()}
     else:
         metadata = _metadata(cfg, ds)
     c = metadata.context_length
@@ -274,6 +283,8 @@ def train(cfg: TrainConfig) -> dict:
     model = build_model(metadata).to(device)
     if state:
         model.load_state_dict(state["state_dict"])
+    elif cfg.init is not None:
+        model.load_state_dict(state_init)
     run = cfg.run_length if c > 1 else 1
     if run > 1:
         run = min(run, cfg.batch_size)
