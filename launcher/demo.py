@@ -428,6 +428,7 @@ def build_roles(args, endpoint: str, instance: str, udp_port: int, log_dir: Path
         *connect,
     ]
     controller = ["controller", "--car", args.car, *connect]
+    controller += ["--lockstep"] if args.lockstep else []  # exactly one command (= one sim step) per prediction
     argv = {"sim": sim, "server": server, "agent": agent, "controller": controller}
     for extra in args.extra:
         role, _, arg = extra.partition(":")
