@@ -14,6 +14,22 @@ import numpy as np
 from capture_agent.resize import FrameProcessor
 from capture_agent.sources.base import CapturedFrame, FrameSource
 
+REATTACH_AFTER_S = 1.0
+
+
+def shm_identity(name: str) -> int | None:
+    """The inode of a POSIX shared-memory block (Linux: /dev/shm/NAME), or None where unknown.
+
+    A restarted simulator unlinks and recreates its blocks under the same name; a changed inode
+    tells a reader that its mapping is of the old, dead block.
+    """
+    import os
+
+    try:
+        return os.stat(f"/dev/shm/{name}").st_ino
+    except OSError:
+        return None
+
 
 class SimScreenSource(FrameSource):
     name = "sim"
@@ -32,13 +48,18 @@ class SimScreenSource(FrameSource):
         self._last_counter = 0
         self._full: np.ndarray | None = None
         self.torn_retries = 0
+        self.reattached = 0
+        self._identity: int | None = None
+        self._last_new = time.monotonic()
 
     def _open(self, deadline: float) -> bool:
-        from protocol.shm import ScreenBuffer
+        from protocol.shm import ScreenBuffer, screen_name
 
         while self._buf is None:
             try:
+                self._identity = shm_identity(screen_name(self.instance))
                 self._buf = ScreenBuffer(self.instance)
+                self._last_new = time.monotonic()
             except FileNotFoundError:
                 if time.monotonic() >= deadline:
                     return False
@@ -69,12 +90,36 @@ class SimScreenSource(FrameSource):
                         if self._last_counter and frame.source_index > self._last_counter + 1:
                             self.skipped += frame.source_index - self._last_counter - 1
                         self._last_counter = frame.source_index
+                        self._last_new = time.monotonic()
                         return frame
                 else:
                     self._last_counter = counter  # rate-limited: deliberately not taken
-            if time.monotonic() >= deadline:
+            now_s = time.monotonic()
+            if now_s - self._last_new > REATTACH_AFTER_S and self._maybe_reattach():
+                buf = self._buf
+                continue
+            if now_s >= deadline:
                 return None
             time.sleep(self.poll_s)
+
+    def _maybe_reattach(self) -> bool:
+        """No new frame for a while: if the simulator was restarted (a new block), attach to it."""
+        from protocol.shm import ScreenBuffer, screen_name
+
+        self._last_new = time.monotonic()  # check at most once per REATTACH_AFTER_S
+        ident = shm_identity(screen_name(self.instance))
+        if ident is None or ident == self._identity:
+            return False
+        try:
+            new = ScreenBuffer(self.instance)
+        except (FileNotFoundError, ValueError):
+            return False
+        self._buf.close()
+        self._buf, self._identity = new, ident
+        self._last_counter = 0
+        self._full = None
+        self.reattached += 1
+        return True
 
     def _grab(self, now_ns: int, out: np.ndarray | None) -> CapturedFrame | None:
         buf = self._buf

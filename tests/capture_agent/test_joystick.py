@@ -92,3 +92,22 @@ def test_unavailable_backends_are_usage_errors(spec: str) -> None:
             pytest.skip("python-evdev is installed: the uinput error path differs")
     with pytest.raises(UsageError):
         open_backend(spec)
+
+
+def test_sim_backend_follows_a_restarted_simulator() -> None:
+    inst = uuid.uuid4().hex[:10]
+    joy = VirtualJoystick(inst, create=True)
+    backend = open_backend(f"sim:{inst}")
+    backend.apply(0.3, 0.3, 0.0)
+    joy.close()  # the simulator exits ...
+    joy2 = VirtualJoystick(inst, create=True)  # ... and a new one starts
+    try:
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and joy2.read().throttle != 0.9:
+            backend.apply(-0.1, 0.9, 0.0)
+            time.sleep(0.05)
+        s = joy2.read()
+        assert (s.steer, s.throttle) == (-0.1, 0.9) and backend.reattached == 1
+    finally:
+        backend.close()
+        joy2.close()

@@ -121,3 +121,27 @@ def test_bad_specs_are_usage_errors(spec: str, match: str) -> None:
 def test_screen_capture_without_a_display_is_a_clear_error() -> None:
     with pytest.raises(UsageError, match="screen capture is not available"):
         open_source("screen:1", FrameProcessor((200, 66)))
+
+
+def test_sim_source_follows_a_restarted_simulator() -> None:
+    inst = uuid.uuid4().hex[:10]
+    first = ScreenWriter(inst, 320, 180, rate_hz=60).start()
+    src = open_source(f"sim:{inst}", FrameProcessor((200, 66)))
+    try:
+        assert src.read(5.0) is not None
+        first.close()  # the simulator exits (unlinks its screen) ...
+        second = ScreenWriter(inst, 640, 360, rate_hz=60).start()  # ... and a new one starts
+        try:
+            got = None
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                f = src.read(0.5)
+                if f is not None and src.reattached:
+                    got = f
+                    break
+            assert got is not None and src.reattached == 1
+            assert got.image.shape == (66, 200, 3) and got.source_index < 200  # the new screen's counter
+        finally:
+            second.close()
+    finally:
+        src.close()
