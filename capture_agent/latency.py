@@ -152,7 +152,6 @@ def ramp_test(
     if not 0 < amplitude <= 1.0 or rate_per_s <= 0:
         raise ValueError("amplitude must be in (0, 1] and rate > 0")
     report = RampReport(rate_per_s, amplitude)
-    ramp_s = amplitude / rate_per_s
     plan: list[tuple[int, int, int]] = []
     for k in range(repeats):
         direction = 1 if k % 2 == 0 else -1
@@ -178,7 +177,6 @@ def ramp_test(
         r = fit_ramp(t_ns, steer, t0, direction, rate_per_s, amplitude, end + int(0.5e9))
         if r is not None:
             report.repeats.append(r)
-    del ramp_s
     if report.repeats:
         lags = [r.lag_ms for r in report.repeats]
         report.lag_ms = float(np.median(lags))
