@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
+from typing import TypeVar
 
 import numpy as np
+
+T = TypeVar("T")
 
 _SCREEN_MAGIC = 0x44525343  # "DRSC"
 _JOY_MAGIC = 0x44524A59  # "DRJY"
@@ -52,8 +56,12 @@ def joystick_name(instance: str) -> str:
     return f"deepracing-joystick-{instance}"
 
 
+_CREATED_HERE: set[str] = set()
+
+
 def _open(name: str, size: int, create: bool) -> shared_memory.SharedMemory:
     if create:
+        _CREATED_HERE.add(name)
         try:
             old = shared_memory.SharedMemory(name=name)
             old.close()
@@ -65,8 +73,10 @@ def _open(name: str, size: int, create: bool) -> shared_memory.SharedMemory:
         shm = shared_memory.SharedMemory(name=name)
     except FileNotFoundError as exc:
         raise FileNotFoundError(f"no shared memory {name!r}: is the simulator running?") from exc
-    # A reader must not unlink the writer's block when it exits (Python < 3.13 has no track=False).
-    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    # A reader must not unlink the writer's block when it exits (Python < 3.13 has no track=False);
+    # a block this process created stays registered so that its creator's unlink is tracked.
+    if name not in _CREATED_HERE:
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
     return shm
 
 
@@ -95,6 +105,7 @@ class ScreenBuffer:
             if int(self._header["magic"]) != _SCREEN_MAGIC:
                 raise ValueError(f"shared memory {screen_name(instance)!r} is not a DeepRacing screen")
         self._owner = create
+        self.torn_reads = 0
         self.width, self.height = int(self._header["width"]), int(self._header["height"])
         self.channels = int(self._header["channels"])
         self._pixels = np.ndarray(
@@ -137,6 +148,27 @@ class ScreenBuffer:
             if int(h["seq"]) == s0:
                 return ScreenFrame(out, counter, ts, st)
             time.sleep(0)
+        raise TimeoutError("screen buffer kept changing while being read")
+
+    def read_with(self, process: Callable[[np.ndarray], T], timeout_s: float = 0.5) -> tuple[T, int, int, float] | None:
+        """Run ``process`` on the live pixels (no copy) and return (its result, frame counter,
+        timestamp_ns, sim_time), retrying if the writer touched the frame meanwhile; None before
+        the first frame. ``process`` must copy what it keeps (e.g. resize into its own array)."""
+        h = self._header
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            s0 = int(h["seq"])
+            if s0 & 1:
+                time.sleep(0)
+                continue
+            counter = int(h["frame_counter"])
+            if counter == 0:
+                return None
+            ts, st = int(h["timestamp_ns"]), float(h["sim_time"])
+            result = process(self._pixels)
+            if int(h["seq"]) == s0:
+                return result, counter, ts, st
+            self.torn_reads += 1
         raise TimeoutError("screen buffer kept changing while being read")
 
     def close(self) -> None:

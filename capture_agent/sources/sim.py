@@ -46,7 +46,6 @@ class SimScreenSource(FrameSource):
         self.instance, self.poll_s, self.open_timeout_s = instance, poll_s, open_timeout_s
         self._buf = None
         self._last_counter = 0
-        self._full: np.ndarray | None = None
         self.torn_retries = 0
         self.reattached = 0
         self._identity: int | None = None
@@ -117,31 +116,19 @@ class SimScreenSource(FrameSource):
         self._buf.close()
         self._buf, self._identity = new, ident
         self._last_counter = 0
-        self._full = None
         self.reattached += 1
         return True
 
     def _grab(self, now_ns: int, out: np.ndarray | None) -> CapturedFrame | None:
         buf = self._buf
-        header = getattr(buf, "_header", None)
-        pixels = getattr(buf, "_pixels", None)
-        if header is not None and pixels is not None:
-            for _ in range(20):
-                s0 = int(header["seq"])
-                if s0 & 1:
-                    continue
-                counter = int(header["frame_counter"])
-                sim_time = float(header["sim_time"])
-                small = self.processor(pixels, out)  # reads shared memory directly
-                if int(header["seq"]) == s0:
-                    return CapturedFrame(small, now_ns, counter, sim_time)
-                self.torn_retries += 1
-        if self._full is None:
-            self._full = np.empty((buf.height, buf.width, buf.channels), np.uint8)
-        shot = buf.read(out=self._full)
+        before = buf.torn_reads
+        # crop + resize straight from shared memory, no full-size copy
+        shot = buf.read_with(lambda pixels: self.processor(pixels, out))
+        self.torn_retries += buf.torn_reads - before
         if shot is None:
             return None
-        return CapturedFrame(self.processor(shot.image, out), now_ns, shot.frame_counter, shot.sim_time)
+        small, counter, _, sim_time = shot
+        return CapturedFrame(small, now_ns, counter, sim_time)
 
     def close(self) -> None:
         if self._buf is not None:

@@ -1,6 +1,7 @@
 import subprocess
 import sys
 import threading
+import time
 import uuid
 
 import numpy as np
@@ -24,8 +25,9 @@ def test_screen_reader_sees_consistent_frames_while_writer_runs():
         t = threading.Thread(target=write)
         t.start()
         seen = 0
+        deadline = time.monotonic() + 20
         try:
-            for _ in range(2000):
+            while seen < 200 and t.is_alive() and time.monotonic() < deadline:
                 f = reader.read()
                 if f is not None:
                     # every pixel of a frame comes from the same write
@@ -36,6 +38,15 @@ def test_screen_reader_sees_consistent_frames_while_writer_runs():
             t.join(timeout=10)
         assert seen > 0
         assert reader.frame_counter >= 1
+
+
+def test_read_with_processes_live_pixels():
+    name = uuid.uuid4().hex[:12]
+    with ScreenBuffer(name, 8, 4, create=True) as writer, ScreenBuffer(name) as reader:
+        assert reader.read_with(lambda px: px.sum()) is None
+        writer.write(np.full((4, 8, 3), 2, np.uint8), sim_time=1.5, timestamp_ns=77)
+        total, counter, ts, sim_time = reader.read_with(lambda px: int(px.sum()))
+        assert (total, counter, ts, sim_time) == (4 * 8 * 3 * 2, 1, 77, 1.5)
 
 
 def test_joystick_crosses_processes():
