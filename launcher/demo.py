@@ -486,6 +486,13 @@ def run(args: argparse.Namespace) -> int:
     roles = build_roles(args, endpoint, instance, udp_port, log_dir, metrics_json)
     by_name = {r.name: r for r in roles}
     interrupted = False
+    sigint = {"n": 0}
+
+    def _on_sigint(_sig, _frm):  # count Ctrl-Cs, so one that lands during teardown still means "interrupted"
+        sigint["n"] += 1
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, _on_sigint)
     outcome = "error"
     t_start = time.monotonic()
     try:
@@ -525,7 +532,8 @@ def run(args: argparse.Namespace) -> int:
                 (kept / r.log_path.name).write_bytes(r.log_path.read_bytes())
         out.line(f"role logs kept in {kept}")
     tmp.cleanup()
-    return 130 if interrupted else code
+    signal.signal(signal.SIGINT, previous)
+    return 130 if interrupted or sigint["n"] else code
 
 
 def _sim_ready(instance: str) -> bool:
