@@ -60,6 +60,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--metrics-json", type=Path, default=None, help="write the simulator's closed-loop metrics here")
     p.add_argument(
+        "--off-track-limit",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="stop when the car has been off the track for S simulated seconds (default 10; 0 = never)",
+    )
+    p.add_argument(
         "--report-json",
         type=Path,
         default=None,
@@ -199,6 +206,8 @@ class LiveStats:
     outside: bool = False
     distance_m: float = 0.0  # odometer: path length driven, on or off the track
     progress_m: float = 0.0  # distance made good along the track's centre line
+    outside_since: float = 0.0  # simulated time the car last left the track
+    off_track_s: float = 0.0  # simulated seconds it has been off the track without coming back
     _last_s: float | None = None
     max_speed: float = 0.0
     _last_pos: tuple | None = None
@@ -221,7 +230,9 @@ class LiveStats:
                 out = self._metrics.update(t.session_time, np.array(pos), np.array([t.forward.x, t.forward.z]))
                 if out > 0 and not self.outside:
                     self.boundary_failures += 1
+                    self.outside_since = t.session_time
                 self.outside = out > 0
+                self.off_track_s = t.session_time - self.outside_since if self.outside else 0.0
                 s_now = float(self.track.progress(np.array([pos]))[0])
                 if self._last_s is not None:
                     ds = s_now - self._last_s
@@ -593,6 +604,12 @@ def _drive(by_name: dict[str, Role], stats: LiveStats, args, out, max_wall: floa
                 return "error"
         if now - t0 >= max_wall:
             return "duration"
+        if args.off_track_limit > 0 and stats.off_track_s > args.off_track_limit:
+            out.line(
+                f"the car left the track and stayed off it for {args.off_track_limit:.0f} s of simulated time: "
+                "stopping (that is the model's driving, not the loop; --off-track-limit 0 keeps going)"
+            )
+            return "off_track"
         out.progress(_progress(stats, args, now - t0))
         if args.plain and now >= next_line:
             next_line = now + 5.0

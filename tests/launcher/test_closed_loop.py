@@ -53,6 +53,8 @@ def test_controller_drives_a_lap_length_from_the_servers_predictions(tmp_path):
         str(tmp_path / "logs"),
         "--duration",
         "420",
+        "--off-track-limit",
+        "0",
         "--extra",
         "sim:--max-time=200",  # simulated seconds: enough for a lap's length at the car's speed
     ]
