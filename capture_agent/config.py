@@ -7,22 +7,20 @@ simulator's screen ``sim:default``, telemetry on UDP 20777, no joystick, no reco
 
 from __future__ import annotations
 
-import json
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, field_validator
-from pydantic_settings import BaseSettings, InitSettingsSource, SettingsConfigDict
+from pydantic import Field, field_validator
+from pydantic_settings import SettingsConfigDict
 
 from capture_agent.joystick.base import Calibration
 from capture_agent.joystick.deadman import DeadmanSettings
 from capture_agent.resize import Roi, parse_size
-from protocol.errors import UsageError
+from protocol.settings import LayeredSettings
 from protocol.zenoh_config import ZenohSettings
 
 
-class AgentSettings(BaseSettings):
+class AgentSettings(LayeredSettings):
     model_config = SettingsConfigDict(env_prefix="DEEPRACING_AGENT_", env_nested_delimiter="__", extra="forbid")
 
     car: str = Field(default="0", description="car id: the <car> of every key and topic")
@@ -92,34 +90,6 @@ class AgentSettings(BaseSettings):
         return Roi.parse(self.roi) if self.roi else None
 
 
-def read_config_file(path: str | Path) -> dict[str, Any]:
-    """A TOML or JSON file as a dict (an ``[agent]`` table is used if present)."""
-    p = Path(path)
-    if not p.is_file():
-        raise UsageError(f"no config file at {p}")
-    try:
-        data = json.loads(p.read_text()) if p.suffix.lower() == ".json" else tomllib.loads(p.read_text())
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise UsageError(f"config file {p} does not parse: {exc}") from None
-    if isinstance(data.get("agent"), dict):
-        data = data["agent"]
-    return data
-
-
 def load_settings(config_file: str | Path | None = None, overrides: dict[str, Any] | None = None) -> AgentSettings:
     """Merge the layers; a bad value anywhere is a UsageError naming the field."""
-    file_data = read_config_file(config_file) if config_file else {}
-
-    class _Layered(AgentSettings):
-        @classmethod
-        def settings_customise_sources(
-            cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings
-        ):
-            return (init_settings, env_settings, InitSettingsSource(settings_cls, file_data))
-
-    try:
-        return AgentSettings.model_validate(_Layered(**(overrides or {})).model_dump())
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise UsageError(f"agent setting {where}: {first['msg']}") from None
+    return AgentSettings.load(config_file, "agent", overrides)

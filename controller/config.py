@@ -5,23 +5,18 @@ The defaults drive the simulator's default car (wheelbase 3.6 m, 0.35 rad full l
 
 from __future__ import annotations
 
-import json
-import tomllib
-from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
 from protocol import keys
-from protocol.errors import UsageError
+from protocol.settings import LayeredSettings
 from protocol.zenoh_config import ZenohSettings
 
-_CONFIG_FILE: ContextVar[Path | None] = ContextVar("deepracing_controller_config_file", default=None)
 
-
-class ControllerSettings(BaseSettings):
+class ControllerSettings(LayeredSettings):
     """Everything ``deepracing controller`` can be told; env vars are ``DEEPRACING_CONTROLLER_<FIELD>``."""
 
     model_config = SettingsConfigDict(env_prefix="DEEPRACING_CONTROLLER_", env_nested_delimiter="__", extra="forbid")
@@ -97,66 +92,7 @@ class ControllerSettings(BaseSettings):
             raise ValueError(f"max_lookahead_m {self.max_lookahead_m} < min_lookahead_m {self.min_lookahead_m}")
         return self
 
-    @classmethod
-    def settings_customise_sources(
-        cls,
-        settings_cls: type[BaseSettings],
-        init_settings: PydanticBaseSettingsSource,
-        env_settings: PydanticBaseSettingsSource,
-        dotenv_settings: PydanticBaseSettingsSource,
-        file_secret_settings: PydanticBaseSettingsSource,
-    ) -> tuple[PydanticBaseSettingsSource, ...]:
-        # first wins: flags (init) > environment > file > defaults
-        return (init_settings, env_settings, _FileSource(settings_cls))
-
-
-class _FileSource(PydanticBaseSettingsSource):
-    """Values from the config file named by ``load_settings(config_file=...)``."""
-
-    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:  # pragma: no cover - unused
-        return None, field_name, False
-
-    def __call__(self) -> dict[str, Any]:
-        path = _CONFIG_FILE.get()
-        return read_config_file(path) if path is not None else {}
-
-
-def read_config_file(path: Path) -> dict[str, Any]:
-    """A TOML or JSON file; a ``[controller]`` table is used if present (one file may hold every role)."""
-    if not path.is_file():
-        raise UsageError(f"config file {path} does not exist")
-    text = path.read_text()
-    is_json = path.suffix.lower() == ".json"
-    try:
-        data = json.loads(text) if is_json else tomllib.loads(text)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise UsageError(f"config file {path} is not valid {'JSON' if is_json else 'TOML'}: {exc}") from exc
-    if not isinstance(data, dict):
-        raise UsageError(f"config file {path} must hold a table/object of settings")
-    section = data.get("controller", data)
-    if not isinstance(section, dict):
-        raise UsageError(f"config file {path}: [controller] must be a table")
-    return section
-
 
 def load_settings(config_file: str | Path | None = None, **flags: Any) -> ControllerSettings:
     """Merge the sources; ``flags`` holds only the options the user actually gave (None = not given)."""
-    given = {k: v for k, v in flags.items() if v is not None}
-    token = _CONFIG_FILE.set(Path(config_file) if config_file else None)
-    try:
-        return ControllerSettings(**given)
-    except ValueError as exc:
-        raise UsageError(f"invalid controller configuration: {_short(exc)}") from exc
-    finally:
-        _CONFIG_FILE.reset(token)
-
-
-def _short(exc: ValueError) -> str:
-    errors = getattr(exc, "errors", None)
-    if callable(errors):
-        parts = []
-        for e in errors():
-            loc = ".".join(str(p) for p in e.get("loc", ())) or "settings"
-            parts.append(f"{loc}: {e.get('msg', '')}")
-        return "; ".join(parts)
-    return str(exc)
+    return ControllerSettings.load(config_file, "controller", {k: v for k, v in flags.items() if v is not None})

@@ -5,26 +5,23 @@ The defaults run the demo on one machine (shipped checkpoint, auto device, HTTP 
 
 from __future__ import annotations
 
-import json
 import os
-import tomllib
-from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field, field_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
 from protocol.errors import UsageError
+from protocol.settings import LayeredSettings
 from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
-_CONFIG_FILE: ContextVar[Path | None] = ContextVar("deepracing_server_config_file", default=None)
 
 Accel = Literal["auto", "eager", "jit", "bf16", "onnx"]
 
 
-class ServerSettings(BaseSettings):
+class ServerSettings(LayeredSettings):
     """Everything ``deepracing server`` can be told; env vars are ``DEEPRACING_SERVER_<FIELD>``."""
 
     model_config = SettingsConfigDict(
@@ -69,53 +66,10 @@ class ServerSettings(BaseSettings):
             raise ValueError(f"device {v!r} is not auto, cpu, cuda or cuda:N")
         return v
 
-    @classmethod
-    def settings_customise_sources(
-        cls,
-        settings_cls: type[BaseSettings],
-        init_settings: PydanticBaseSettingsSource,
-        env_settings: PydanticBaseSettingsSource,
-        dotenv_settings: PydanticBaseSettingsSource,
-        file_secret_settings: PydanticBaseSettingsSource,
-    ) -> tuple[PydanticBaseSettingsSource, ...]:
-        return (init_settings, env_settings, _FileSource(settings_cls))
-
-
-class _FileSource(PydanticBaseSettingsSource):
-    """Values from the config file named by ``load_settings(config_file=...)`` (TOML or JSON)."""
-
-    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:  # pragma: no cover - unused
-        return None, field_name, False
-
-    def __call__(self) -> dict[str, Any]:
-        path = _CONFIG_FILE.get()
-        return read_config_file(path) if path is not None else {}
-
-
-def read_config_file(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise UsageError(f"config file {path} does not exist")
-    text = path.read_text()
-    try:
-        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise UsageError(
-            f"config file {path} is not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {exc}"
-        ) from exc
-    # a [server] table is accepted so one file can hold several roles' sections
-    return data.get("server", data) if isinstance(data, dict) else {}
-
 
 def load_settings(config_file: str | Path | None = None, **flags: Any) -> ServerSettings:
     """Merge the sources; ``flags`` holds only the options the user actually gave (None = not given)."""
-    given = {k: v for k, v in flags.items() if v is not None}
-    token = _CONFIG_FILE.set(Path(config_file) if config_file else None)
-    try:
-        return ServerSettings(**given)
-    except ValueError as exc:
-        raise UsageError(f"invalid server configuration: {exc}") from exc
-    finally:
-        _CONFIG_FILE.reset(token)
+    return ServerSettings.load(config_file, "server", {k: v for k, v in flags.items() if v is not None})
 
 
 def default_checkpoint() -> Path:

@@ -165,7 +165,7 @@ def test_agent_bad_flags_are_one_line_errors(tmp_path: Path) -> None:
     for args, msg in [
         (["--frame-size", "huge"], "frame_size"),
         (["--frame-source", "bogus:1", "--no-udp"], "is not one of"),
-        (["--config", str(tmp_path / "missing.toml")], "no config file"),
+        (["--config", str(tmp_path / "missing.toml")], "does not exist"),
     ]:
         out = subprocess.run(
             [PYTHON, "-m", "launcher.main", "agent", *args], capture_output=True, text=True, timeout=60

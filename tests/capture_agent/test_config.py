@@ -59,7 +59,7 @@ def test_json_config_and_agent_table(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("text", "match"),
-    [("udp_port = 99999\n", "udp_port"), ("nonsense = 1\n", "nonsense"), ("car = [\n", "does not parse")],
+    [("udp_port = 99999\n", "udp_port"), ("nonsense = 1\n", "nonsense"), ("car = [\n", "not valid TOML")],
 )
 def test_bad_config_is_a_usage_error(tmp_path: Path, text: str, match: str) -> None:
     p = tmp_path / "bad.toml"
