@@ -29,7 +29,6 @@ class RecorderLike(Protocol):
 
 
 _STOP = (0, b"")
-_DIR = 1.0 / 32767.0
 
 
 def all_cars_telemetry(pkt, receive_time_ns: int, car_id: str) -> list[Telemetry]:
@@ -38,43 +37,18 @@ def all_cars_telemetry(pkt, receive_time_ns: int, car_id: str) -> list[Telemetry
     Other cars have no car-telemetry/lap state here (speed is |velocity|), which is what tools
     that draw the field need. Cars at the origin (empty grid slots) are skipped.
     """
-    import math
+    from protocol.f1.ego import motion_telemetry
 
-    from protocol.f1.ego import orientation_from_axes
-    from protocol.messages import Quaternion, Vec3
-
-    n = 20 if pkt.packet_format == 2019 else 22
-    k = "car_motion_data"
     out = []
-    for i in range(n):
-        pos = (pkt[k, i, "world_position_x"], pkt[k, i, "world_position_y"], pkt[k, i, "world_position_z"])
-        if pos == (0.0, 0.0, 0.0):
+    for i in range(20 if pkt.packet_format == 2019 else 22):
+        if (
+            pkt["car_motion_data", i, "world_position_x"] == 0.0
+            and pkt["car_motion_data", i, "world_position_z"] == 0.0
+        ):
             continue
-        vel = (pkt[k, i, "world_velocity_x"], pkt[k, i, "world_velocity_y"], pkt[k, i, "world_velocity_z"])
-        f = tuple(pkt[k, i, f"world_forward_dir_{a}"] * _DIR for a in "xyz")
-        r = tuple(pkt[k, i, f"world_right_dir_{a}"] * _DIR for a in "xyz")
-        if not (math.isfinite(sum(pos)) and math.isfinite(sum(vel))):
-            continue
-        fn, rn = math.sqrt(sum(c * c for c in f)), math.sqrt(sum(c * c for c in r))
-        f = tuple(c / fn for c in f) if fn > 1e-6 else (0.0, 0.0, 1.0)
-        r = tuple(c / rn for c in r) if rn > 1e-6 else (1.0, 0.0, 0.0)
-        w, qx, qy, qz = orientation_from_axes(f, r)
-        out.append(
-            Telemetry(
-                car_id=f"{car_id}-{i:02d}",
-                receive_time_ns=receive_time_ns,
-                session_time=pkt.session_time,
-                game_frame=pkt.frame_identifier,
-                packet_format=pkt.packet_format,
-                session_uid=pkt.session_uid,
-                position=Vec3(x=pos[0], y=pos[1], z=pos[2]),
-                velocity=Vec3(x=vel[0], y=vel[1], z=vel[2]),
-                forward=Vec3(x=f[0], y=f[1], z=f[2]),
-                right=Vec3(x=r[0], y=r[1], z=r[2]),
-                orientation=Quaternion(w=w, x=qx, y=qy, z=qz),
-                speed=math.sqrt(sum(c * c for c in vel)),
-            )
-        )
+        t = motion_telemetry(pkt, i, receive_time_ns, f"{car_id}-{i:02d}")
+        if t is not None:
+            out.append(t)
     return out
 
 

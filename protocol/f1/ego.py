@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from protocol.f1.packet import Packet
 from protocol.f1.spec import PacketId
@@ -127,7 +128,7 @@ class EgoTracker:
         return None
 
     def _telemetry(self, p: Packet, idx: int) -> None:
-        if idx >= 22 or (p.packet_format == 2019 and idx >= 20):
+        if not _has_car(p, idx):
             return
         s = self.state
         key = "car_telemetry_data"
@@ -138,7 +139,7 @@ class EgoTracker:
         s.gear = p[key, idx, "gear"]
 
     def _lap(self, p: Packet, idx: int) -> None:
-        if idx >= 22 or (p.packet_format == 2019 and idx >= 20):
+        if not _has_car(p, idx):
             return
         s = self.state
         s.lap = p["lap_data", idx, "current_lap_num"]
@@ -149,34 +150,14 @@ class EgoTracker:
             s.lap_time = p["lap_data", idx, "current_lap_time_in_ms"] / 1000.0
 
     def _motion(self, p: Packet, idx: int, receive_time_ns: int) -> Telemetry | None:
-        if idx >= 22 or (p.packet_format == 2019 and idx >= 20):
+        if not _has_car(p, idx):
             return None  # 255 = spectating / no player car
-        k = "car_motion_data"
-        pos = (p[k, idx, "world_position_x"], p[k, idx, "world_position_y"], p[k, idx, "world_position_z"])
-        vel = (p[k, idx, "world_velocity_x"], p[k, idx, "world_velocity_y"], p[k, idx, "world_velocity_z"])
-        session_time = p.session_time
-        if not all(map(math.isfinite, (*pos, *vel, session_time))):
-            self.invalid += 1  # NaN/inf would not survive JSON; a broken packet is dropped, counted
-            return None
-        fwd = tuple(p[k, idx, f"world_forward_dir_{a}"] * _DIR_SCALE for a in "xyz")
-        rgt = tuple(p[k, idx, f"world_right_dir_{a}"] * _DIR_SCALE for a in "xyz")
-        f = _unit(fwd) or (0.0, 0.0, 1.0)
-        r = _unit(rgt) or (-f[2], 0.0, f[0])
-        w, qx, qy, qz = orientation_from_axes(f, r)
         s = self.state
-        self.emitted += 1
-        return Telemetry(
-            car_id=self.car_id,
-            receive_time_ns=max(0, int(receive_time_ns)),
-            session_time=session_time,
-            game_frame=p.frame_identifier,
-            packet_format=p.packet_format,
-            session_uid=p.session_uid,
-            position=Vec3(x=pos[0], y=pos[1], z=pos[2]),
-            velocity=Vec3(x=vel[0], y=vel[1], z=vel[2]),
-            forward=Vec3(x=f[0], y=f[1], z=f[2]),
-            right=Vec3(x=r[0], y=r[1], z=r[2]),
-            orientation=Quaternion(w=w, x=qx, y=qy, z=qz),
+        t = motion_telemetry(
+            p,
+            idx,
+            receive_time_ns,
+            self.car_id,
             speed=s.speed,
             steer=s.steer,
             throttle=s.throttle,
@@ -186,3 +167,46 @@ class EgoTracker:
             lap_distance=s.lap_distance,
             lap_time=s.lap_time,
         )
+        if t is None:
+            self.invalid += 1  # NaN/inf would not survive JSON; a broken packet is dropped, counted
+            return None
+        self.emitted += 1
+        return t
+
+
+def _has_car(p: Packet, idx: int) -> bool:
+    return idx < (20 if p.packet_format == 2019 else 22)
+
+
+def motion_telemetry(p: Packet, idx: int, receive_time_ns: int, car_id: str, **state: Any) -> Telemetry | None:
+    """Pose and velocity of car ``idx`` in a motion packet (SI units, unit axes) as Telemetry;
+    ``state`` fills the fields other packets carry (speed, steer, lap, …). None for an empty slot
+    (255 = spectating) or a non-finite pose."""
+    if not _has_car(p, idx):
+        return None
+    k = "car_motion_data"
+    pos = (p[k, idx, "world_position_x"], p[k, idx, "world_position_y"], p[k, idx, "world_position_z"])
+    vel = (p[k, idx, "world_velocity_x"], p[k, idx, "world_velocity_y"], p[k, idx, "world_velocity_z"])
+    session_time = p.session_time
+    if not all(map(math.isfinite, (*pos, *vel, session_time))):
+        return None
+    fwd = tuple(p[k, idx, f"world_forward_dir_{a}"] * _DIR_SCALE for a in "xyz")
+    rgt = tuple(p[k, idx, f"world_right_dir_{a}"] * _DIR_SCALE for a in "xyz")
+    f = _unit(fwd) or (0.0, 0.0, 1.0)
+    r = _unit(rgt) or (-f[2], 0.0, f[0])
+    w, qx, qy, qz = orientation_from_axes(f, r)
+    state.setdefault("speed", math.sqrt(sum(c * c for c in vel)))
+    return Telemetry(
+        car_id=car_id,
+        receive_time_ns=max(0, int(receive_time_ns)),
+        session_time=session_time,
+        game_frame=p.frame_identifier,
+        packet_format=p.packet_format,
+        session_uid=p.session_uid,
+        position=Vec3(x=pos[0], y=pos[1], z=pos[2]),
+        velocity=Vec3(x=vel[0], y=vel[1], z=vel[2]),
+        forward=Vec3(x=f[0], y=f[1], z=f[2]),
+        right=Vec3(x=r[0], y=r[1], z=r[2]),
+        orientation=Quaternion(w=w, x=qx, y=qy, z=qz),
+        **state,
+    )
