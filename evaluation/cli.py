@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     p.add_argument("--frame-rate", type=float, default=None, help="model frame rate (default: the checkpoint's)")
     p.add_argument("--gamma", type=float, default=0.3, help="pure-pursuit lookahead γ (s)")
     p.add_argument("--speed-scale", type=float, default=1.0, help="scale of the predicted curve's speed")
+    p.add_argument("--min-lookahead", type=float, default=6.0, help="shortest pure-pursuit lookahead (m)")
+    p.add_argument("--speed-law", choices=["bangbang", "pi"], default="bangbang", help="the controller's speed law")
     p.add_argument("--out", type=Path, default=Path("runs/eval-closedloop"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
@@ -54,7 +56,7 @@ def _closedloop(args) -> int:
     cfg = ClosedLoopConfig(
         checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, gamma_s=args.gamma, speed_scale=args.speed_scale, out=args.out, seed=args.seed,
-        progress=not args.no_progress,
+        min_lookahead_m=args.min_lookahead, speed_law=args.speed_law, progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))

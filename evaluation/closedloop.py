@@ -2,9 +2,9 @@
 
 The simulator steps at its own rate; every 1/frame_rate s the model sees the newest C rendered
 frames (at model size) and its output is held until the next frame. Trajectory outputs go through
-pure pursuit (protocol.pure_pursuit: lookahead γ·v from the rear axle) for steering and a speed
-loop on the curve's own velocity at the lookahead point (Bézier: closed-form derivative; waypoints:
-finite differences); end-to-end outputs are applied directly. Metrics come from
+the controller's own law (controller.pure_pursuit_control: pure pursuit with lookahead γ·v from the
+rear axle, bang-bang or PI speed law on the curve's velocity at the lookahead point, traction cap;
+waypoints are fitted with a Bézier curve first); end-to-end outputs are applied directly. Metrics come from
 simulator.metrics (laps, lap time, boundary failures, BFS, TBF, DBF, distance to the racing line).
 A run ends after ``laps`` laps, ``max_seconds``, or when the car is more than ``crash_m`` outside
 the track (a crash: the run did not finish).
@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -35,7 +36,7 @@ class ClosedLoopConfig(BaseModel):
     gamma_s: float = Field(default=0.3, gt=0)
     min_lookahead_m: float = 6.0
     speed_scale: float = Field(default=1.0, gt=0)
-    speed_gain: float = 0.5
+    speed_law: Literal["bangbang", "pi"] = "bangbang"
     crash_m: float = 8.0
     out: Path = Path("runs/eval-closedloop")
     seed: int = 0
@@ -43,44 +44,43 @@ class ClosedLoopConfig(BaseModel):
 
 
 class TrajectoryPilot:
-    """Model output (ego frame at the frame's time) → (steer, throttle, brake)."""
+    """Model output (ego frame at the frame's time) → (steer, throttle, brake) with the product
+    controller's own law (``controller.pure_pursuit_control.control``: pure pursuit from the rear
+    axle, the configured speed law, traction cap), so closed-loop figures describe the controller
+    the demo runs. Waypoint outputs are fitted with a degree-7 Bézier curve, as the server does."""
 
     def __init__(self, metadata, vehicle, cfg: ClosedLoopConfig):
-        self.md, self.veh, self.cfg = metadata, vehicle, cfg
+        from dataclasses import replace
 
-    def path(self, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from controller.config import ControllerSettings
+        from controller.node import make_speed_law
+        from controller.pure_pursuit_control import PursuitParams
+
+        settings = ControllerSettings(speed_law=cfg.speed_law)
+        self.md = metadata
+        self.params = replace(
+            PursuitParams.from_settings(settings),
+            gamma=cfg.gamma_s,
+            min_lookahead_m=cfg.min_lookahead_m,
+            speed_scale=cfg.speed_scale,
+            wheelbase_m=vehicle.wheelbase_m,
+            max_steer_rad=vehicle.max_steer_rad,
+        )
+        self.law = make_speed_law(settings)
+
+    def control(self, out: np.ndarray, speed: float, yaw_rate: float, dt: float) -> tuple[float, float, float]:
+        from controller.pure_pursuit_control import control
         from protocol import bezier
-
-        md = self.md
-        if md.output == "bezier":
-            p = bezier.evaluate(out.astype(np.float64), 60)
-            v = bezier.derivative_seconds(out.astype(np.float64), 60, md.horizon_s)
-            return p, v
-        dt = md.horizon_s / (len(out) - 1)
-        return out.astype(np.float64), np.gradient(out.astype(np.float64), dt, axis=0)
-
-    def control(self, out: np.ndarray, speed: float) -> tuple[float, float, float]:
-        from protocol.pure_pursuit import select_lookahead, steering_angle
 
         if self.md.output == "controls":
             a = float(out[1])
             return float(np.clip(out[0], -1, 1)), float(np.clip(a, 0, 1)), float(np.clip(-a, 0, 1))
-        p, v = self.path(out)
-        rear = p.copy()
-        rear[:, 0] += self.veh.cg_to_rear_m
-        ahead = rear[rear[:, 0] > 0.5]
-        look = max(self.cfg.min_lookahead_m, self.cfg.gamma_s * speed)
-        if len(ahead) == 0:
-            return 0.0, 0.0, 0.5
-        i = select_lookahead(ahead, look)
-        steer = steering_angle(ahead[i], self.veh.wheelbase_m) / self.veh.max_steer_rad
-        j = int(np.flatnonzero(rear[:, 0] > 0.5)[i])
-        v_target = float(np.hypot(*v[j])) * self.cfg.speed_scale
-        err = v_target - speed
-        k = self.cfg.speed_gain
-        if err >= 0:
-            return float(np.clip(steer, -1, 1)), float(np.clip(k * err, 0, 1)), 0.0
-        return float(np.clip(steer, -1, 1)), 0.0, float(np.clip(-k * err, 0, 1))
+        cp = out.astype(np.float64) if self.md.output == "bezier" else bezier.fit(out.astype(np.float64), 7)
+        try:
+            c = control(cp, self.md.horizon_s, speed, self.params, self.law, yaw_rate, 0.0, dt)
+        except ValueError:  # a curve that does not evaluate: the controller's safe command
+            return 0.0, 0.0, 1.0
+        return c.steer, c.throttle, c.brake
 
 
 def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
@@ -117,7 +117,7 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
             with torch.no_grad():
                 out = model(model.normalise(x))[0].numpy()
             model_ms.append((time.perf_counter() - t0) * 1e3)
-            cmd = pilot.control(out, st.speed)
+            cmd = pilot.control(out, st.speed, st.yaw_rate, k / cfg.sim_rate)
         st = sim.step(*cmd)
         outside = metrics.update(st.time, st.xz, st.forward[[0, 2]])
         if step % 6 == 0:
