@@ -382,6 +382,14 @@ def describe_checkpoint(path: Path) -> str:
     )
 
 
+def steps_per_model_frame(path: Path, sim_rate_hz: float = 60.0) -> int:
+    """Simulator frames (1/60 s) between two frames the model sees: its training frame rate decides."""
+    from inference_server.models.base import read_metadata
+
+    rate = float(read_metadata(path).extra.get("frame_rate_hz", sim_rate_hz))
+    return max(1, round(sim_rate_hz / rate))
+
+
 def pick_checkpoint() -> tuple[Path, str]:
     """The shipped checkpoint; until one is shipped, the newest one our pipeline made under runs/ (said so)."""
     from inference_server.config import default_checkpoint
@@ -421,7 +429,9 @@ def build_roles(args, endpoint: str, instance: str, udp_port: int, log_dir: Path
         "--metrics-json",
         str(metrics_json),
     ]
-    sim += ["--lockstep"] if args.lockstep else []
+    if args.lockstep:
+        # one command per model frame: the simulator must render at the rate the model was trained on
+        sim += ["--lockstep", "--steps-per-command", str(steps_per_model_frame(args.checkpoint))]
     server = ["server", "--name", f"demo-{instance[:8]}", "--http-port", str(args.http_port), *connect]
     server += ["--checkpoint", str(args.checkpoint)] if args.checkpoint else []
     server += ["--accel", args.accel] if args.accel else []
