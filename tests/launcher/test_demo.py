@@ -51,6 +51,8 @@ def test_ctrl_c_stops_every_role_and_leaves_no_shared_memory(tmp_path):
             "--plain",
             "--duration",
             "120",
+            "--off-track-limit",
+            "0",  # an untrained model leaves the track: the demo must not stop by itself before Ctrl-C
             "--log-dir",
             str(tmp_path / "logs"),
             "--extra",
