@@ -72,11 +72,10 @@ _FLAGS = (
 
 def settings_from_args(args: argparse.Namespace):
     from inference_server.config import load_settings
-    from protocol.zenoh_config import settings_from_args as zenoh_from_args
+    from protocol.zenoh_config import settings_if_given as zenoh_settings_if_given
 
     flags = {k: getattr(args, k, None) for k in _FLAGS}
-    if args.mode != "peer" or args.connect or args.listen or args.multicast_scouting:
-        flags["zenoh"] = zenoh_from_args(args)
+    flags["zenoh"] = zenoh_settings_if_given(args)
     return load_settings(args.config, **flags)
 
 

@@ -57,6 +57,12 @@ def add_zenoh_arguments(parser, default_mode: str = "peer") -> None:  # argparse
     g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast (off by default)")
 
 
+def settings_if_given(args) -> ZenohSettings | None:
+    """The flags' settings when the user gave any Zenoh flag, else None (so a config file decides)."""
+    given = args.mode != "peer" or args.connect or args.listen or args.multicast_scouting
+    return settings_from_args(args) if given else None
+
+
 def settings_from_args(args) -> ZenohSettings:
     return ZenohSettings(
         mode=args.mode, connect=args.connect, listen=args.listen, multicast_scouting=args.multicast_scouting

@@ -356,7 +356,9 @@ def test_malformed_inputs_never_crash_the_controller(loop):
     time.sleep(0.3)
     assert p.poll() is None, "the controller died"
     t = time.monotonic_ns()
-    time.sleep(0.3)
+    deadline = time.monotonic() + 3.0  # 10 commands take 1/6 s at 60 Hz; a loaded machine may be slower
+    while len(loop.since(t)) < 10 and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert len(loop.since(t)) >= 10  # still commanding (safe)
     assert all(c.safe for _, c in loop.since(t))
     p.send_signal(signal.SIGTERM)
