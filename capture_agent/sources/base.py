@@ -42,6 +42,15 @@ class FrameSource(ABC):
         self._next_due = max(self._next_due + period, now_ns + period // 2)
         return True
 
+    def _wait_due(self, timeout_s: float) -> bool:
+        """Sleep until the next frame is due; False if ``timeout_s`` passes first."""
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        while not self._due(time.monotonic_ns()):
+            if time.monotonic_ns() >= deadline:
+                return False
+            self._sleep_until(min(deadline, self._next_due))
+        return True
+
     def _sleep_until(self, deadline_ns: int) -> None:
         left = deadline_ns - time.monotonic_ns()
         if left > 0:

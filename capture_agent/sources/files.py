@@ -34,11 +34,8 @@ class VideoSource(FrameSource):
     def read(self, timeout_s: float = 1.0, out: np.ndarray | None = None) -> CapturedFrame | None:
         if self.eof:
             return None
-        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
-        while not self._due(time.monotonic_ns()):
-            if time.monotonic_ns() >= deadline:
-                return None
-            self._sleep_until(min(deadline, self._next_due))
+        if not self._wait_due(timeout_s):
+            return None
         ok, bgr = self._cap.read()
         if not ok and self.loop and self._index:
             import cv2
@@ -75,11 +72,8 @@ class ImageFolderSource(FrameSource):
 
         if self.eof:
             return None
-        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
-        while not self._due(time.monotonic_ns()):
-            if time.monotonic_ns() >= deadline:
-                return None
-            self._sleep_until(min(deadline, self._next_due))
+        if not self._wait_due(timeout_s):
+            return None
         if self._index >= len(self.files):
             if not self.loop:
                 self.eof = True
