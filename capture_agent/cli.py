@@ -306,6 +306,11 @@ def cmd_latency_clock(args: argparse.Namespace) -> int:
     print(f"intercept {rep.intercept:.6f} s  envelope offset {rep.envelope_offset_ms:.3f} ms")
     print(f"|residual| ms all: p50 {r['p50']:.3f} p90 {r['p90']:.3f} p99 {r['p99']:.3f} max {r['max']:.3f}")
     print(f"|residual| ms inliers: p50 {ri['p50']:.3f} p90 {ri['p90']:.3f} p99 {ri['p99']:.3f} max {ri['max']:.3f}")
+    if late := info.get("sender_late_ms"):
+        print(
+            f"sender ({info['sender_priority']}) sent late by ms: p50 {late['p50']:.3f} p99 {late['p99']:.3f} "
+            f"max {late['max']:.3f} (a late send is a residual no fit can remove)"
+        )
     return 0
 
 

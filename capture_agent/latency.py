@@ -245,6 +245,7 @@ def clock_report(
         received=listener.received,
         sent=sent.get("sent", 0),
         sender_priority=sent.get("priority"),
+        sender_late_ms=sent.get("late_ms", {}),
         decoded=pipeline.decoded,
         garbage=pipeline.garbage,
         kernel_drops=drops,

@@ -109,18 +109,25 @@ def send_capture(
     port: int,
     speed: float = 1.0,
     stop: threading.Event | None = None,
-) -> tuple[int, list[int]]:
-    """Send datagrams to host:port at the capture's pace; returns (count, send times ns)."""
+) -> tuple[list[int], list[int]]:
+    """Send datagrams to host:port at the capture's pace; returns (send times ns, lateness ns).
+
+    The lateness (send time − due time) tells a clock-sync check how good its reference was: a
+    sender the OS or hypervisor descheduled sends late, and no receiver can fit that away.
+    """
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
     sent: list[int] = []
+    late: list[int] = []
     try:
-        for _due, payload in paced(datagrams, speed, stop):
+        for due, payload in paced(datagrams, speed, stop):
             sock.sendto(payload, (host, port))
-            sent.append(time.monotonic_ns())
+            now = time.monotonic_ns()
+            sent.append(now)
+            late.append(now - due)
     finally:
         sock.close()
-    return len(sent), sent
+    return sent, late
 
 
 class CaptureFeeder:
@@ -158,6 +165,15 @@ class CaptureFeeder:
         self._thread.join(timeout=2.0)
 
 
+def _lateness_ms(late_ns: list[int]) -> dict[str, float]:
+    import numpy as np
+
+    if not late_ns:
+        return {}
+    ms = np.asarray(late_ns) / 1e6
+    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m capture_agent.telemetry.replay PCAP --port P``: play a capture to a UDP port like the game."""
     import argparse
@@ -172,11 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loops", type=int, default=1)
     p.add_argument("--pace", choices=["session", "capture"], default="session")
     p.add_argument("--normal-priority", action="store_true", help="do not try SCHED_FIFO / nice −10")
+    p.add_argument("--lateness-list", action="store_true", help="also print every datagram's send lateness (µs)")
     args = p.parse_args(argv)
     data = load_capture(args.capture, args.seconds, pace=args.pace)
     priority = "normal" if args.normal_priority else raise_priority()
-    total = 0
-    first = last = None
+    sent: list[int] = []
+    late: list[int] = []
     stop = threading.Event()
     import signal
 
@@ -185,12 +202,19 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(args.loops):
         if stop.is_set():
             break
-        n, sent = send_capture(data, args.host, args.port, args.speed, stop)
-        total += n
-        if sent:
-            first = sent[0] if first is None else first
-            last = sent[-1]
-    print(json.dumps({"sent": total, "priority": priority, "first_ns": first, "last_ns": last}), flush=True)
+        s, lt = send_capture(data, args.host, args.port, args.speed, stop)
+        sent += s
+        late += lt
+    out = {
+        "sent": len(sent),
+        "priority": priority,
+        "first_ns": sent[0] if sent else None,
+        "last_ns": sent[-1] if sent else None,
+        "late_ms": _lateness_ms(late),
+    }
+    if args.lateness_list:
+        out["late_us"] = [x // 1000 for x in late]
+    print(json.dumps(out), flush=True)
     return 0
 
 

@@ -85,9 +85,13 @@ class ScreenWriter:
         self.buf.close()
 
 
-def start_sender(port: int, seconds: float, path: Path = CATALUNYA, loops: int = 1) -> subprocess.Popen:
+def start_sender(
+    port: int, seconds: float, path: Path = CATALUNYA, loops: int = 1, lateness_list: bool = False
+) -> subprocess.Popen:
     """Send the capture to 127.0.0.1:port in real time from a real subprocess (like the game)."""
     cmd = [PYTHON, "-m", "capture_agent.telemetry.replay", str(path), "--port", str(port), "--loops", str(loops)]
+    if lateness_list:
+        cmd.append("--lateness-list")
     if seconds > 0:
         cmd += ["--seconds", str(seconds)]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
