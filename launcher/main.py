@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "controller": "controller.cli",
     "collect": "training.cli",
     "label": "training.cli",
+    "dagger": "training.cli",
     "train": "training.cli",
     "export": "training.cli",
     "evaluate-openloop": "evaluation.cli",

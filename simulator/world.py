@@ -8,6 +8,7 @@ world frame: ``x`` and ``z`` on the ground, ``y`` up.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -170,6 +171,21 @@ class Simulator:
                 self._lap_start_total += tr.length
         self._state = self._snapshot()
         return self._state
+
+    def fork(self) -> Simulator:
+        """An independent copy of the world as it is now (car, time, laps), sharing the track.
+
+        For looking ahead without touching this world: the DAgger labeller lets the expert drive a
+        fork from the state the model reached. The fork renders with fresh renderers.
+        """
+        other = copy.copy(self)
+        other.vehicle = Vehicle(self.config.vehicle, self.config.physics_hz)
+        other.vehicle.state = self.vehicle.state.copy()
+        other.rng = copy.deepcopy(self.rng)
+        other._renderers = {}
+        other._udp = None
+        other._lap_times = list(self._lap_times)
+        return other
 
     # ------------------------------------------------------------------ read-outs
 

@@ -1,4 +1,4 @@
-"""``deepracing collect | label | train | export`` (heavy imports happen inside the handlers)."""
+"""``deepracing collect | label | dagger | train | export`` (heavy imports happen inside the handlers)."""
 
 from __future__ import annotations
 
@@ -54,7 +54,9 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("train", help="train one of the six model configurations")
     p.add_argument("model", choices=MODELS)
-    p.add_argument("--data", type=Path, required=True, help="dataset directory from `deepracing label`")
+    p.add_argument(
+        "--data", type=Path, nargs="+", required=True, help="dataset directories (`deepracing label`, `dagger`)"
+    )
     p.add_argument("--out", type=Path, default=None, help="run directory (default runs/train/MODEL)")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=32)
@@ -82,6 +84,27 @@ def register(subparsers) -> None:
     p.add_argument("--init", type=Path, default=None, help="fine-tune from this checkpoint's weights (fresh schedule)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
+
+    p = subparsers.add_parser(
+        "dagger",
+        help="the model drives the simulator, the expert labels every frame → a dataset (DAgger)",
+        description="Frames from the states the model drives into, each labelled with the path the expert "
+        "would drive from there (a fork of the simulated world). Train on it together with the expert data.",
+    )
+    p.add_argument("checkpoint", type=Path, help="the policy that drives (a waypoint or Bézier model)")
+    p.add_argument("--out", type=Path, required=True, help="dataset directory to write")
+    p.add_argument("--track", default="builtin")
+    p.add_argument("--sessions", type=int, default=4)
+    p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per session")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--speed-min", type=float, default=0.85, help="smallest expert speed scale")
+    p.add_argument("--speed-max", type=float, default=1.0, help="largest expert speed scale")
+    p.add_argument("--expert-share", type=float, default=0.0, help="share of 1-s blocks the expert drives (β)")
+    p.add_argument("--takeover", type=float, default=0.5, help="m outside the limits at which the expert takes over")
+    p.add_argument("--val-sessions", type=int, default=1, help="sessions held out for validation")
+    p.add_argument("--colour-jitter", type=float, default=0.15, help="renderer colour variation (0..0.5)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_dagger)
 
     p = subparsers.add_parser("export", help="checkpoint → TorchScript / ONNX with metadata")
     p.add_argument("checkpoint", type=Path)
@@ -149,6 +172,26 @@ def _train(args) -> int:
     summary = train(cfg)
     summary.pop("history", None)
     print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _dagger(args) -> int:
+    from training.dagger import DaggerConfig, dagger
+
+    cfg = DaggerConfig(
+        checkpoint=args.checkpoint, out=args.out, track=args.track, sessions=args.sessions, seconds=args.seconds,
+        seed=args.seed, speed_min=args.speed_min, speed_max=args.speed_max, expert_share=args.expert_share,
+        takeover_m=args.takeover, val_sessions=args.val_sessions, colour_jitter=args.colour_jitter,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    manifest = dagger(cfg)
+    rows = manifest["recording_metadata"]
+    for r in rows:
+        print(
+            f"session {r['session']}: {r['frames']} frames, model drove {r['model_frames']}, "
+            f"{r['takeovers']} takeovers, {r['resets']} resets"
+        )
+    print(f"dataset {args.out}: {manifest['num_frames']} frames, {manifest['counts']}")
     return 0
 
 

@@ -66,6 +66,32 @@ def write_dataset(
     return out
 
 
+class ConcatFrames:
+    """Several memory-mapped frame arrays read as one, by index arrays (how the trainer reads)."""
+
+    def __init__(self, parts: list[np.ndarray]):
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+        self.shape = (int(self.offsets[-1]), *parts[0].shape[1:])
+        self.dtype = parts[0].dtype
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index) -> np.ndarray:
+        flat = np.atleast_1d(np.asarray(index))
+        out = np.empty((len(flat), *self.shape[1:]), self.dtype)
+        part = np.searchsorted(self.offsets, flat, side="right") - 1
+        for j in np.unique(part):
+            sel = part == j
+            out[sel] = self.parts[j][flat[sel] - self.offsets[j]]
+        return out[0] if np.ndim(index) == 0 else out
+
+
+# what datasets trained on together must agree on
+_COMPATIBLE = ("horizon_s", "num_points", "bezier_order", "image_height", "image_width")
+
+
 @dataclass
 class LabelledDataset:
     """A dataset opened read-only (frames memory-mapped; labels loaded — they are small)."""
@@ -96,6 +122,48 @@ class LabelledDataset:
         arrays = {n: np.load(root / f"{n}.npy") for n in ARRAYS}
         arrays.update({n: np.load(root / f"{n}.npy") for n in OPTIONAL if (root / f"{n}.npy").is_file()})
         return cls(root, manifest, frames, arrays)
+
+    @classmethod
+    def open_all(cls, roots: list[str | Path] | str | Path) -> LabelledDataset:
+        """One dataset, or several read as one (e.g. expert data + DAgger data): recordings,
+        segments and the validation split are renumbered so each keeps its own."""
+        roots = [roots] if isinstance(roots, str | Path) else list(roots)
+        if not roots:
+            raise UsageError("no dataset given")
+        parts = [cls.open(r) for r in roots]
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0].manifest
+        for p in parts[1:]:
+            for key in _COMPATIBLE:
+                if p.manifest.get(key) != first.get(key):
+                    raise UsageError(
+                        f"datasets {parts[0].root} and {p.root} differ in {key} "
+                        f"({first.get(key)} vs {p.manifest.get(key)}): they cannot be trained on together"
+                    )
+            r0, r1 = float(first.get("frame_rate_hz", 0)), float(p.manifest.get("frame_rate_hz", 0))
+            if abs(r0 - r1) > 0.02 * max(r0, r1, 1e-9):
+                raise UsageError(f"datasets {parts[0].root} and {p.root} have frame rates {r0:.2f} and {r1:.2f} Hz")
+        counts = [max(len(p.manifest.get("recordings", [])), int(p.arrays["recording"].max()) + 1) for p in parts]
+        rec_off = np.cumsum([0, *counts])
+        seg_off = np.cumsum([0] + [int(p.arrays["segment"].max()) + 1 for p in parts])
+        arrays: dict[str, np.ndarray] = {}
+        for name in ARRAYS + OPTIONAL:
+            if all(name in p.arrays for p in parts):
+                arrays[name] = np.concatenate([p.arrays[name] for p in parts])
+        arrays["recording"] = np.concatenate([p.arrays["recording"] + rec_off[i] for i, p in enumerate(parts)])
+        arrays["segment"] = np.concatenate([p.arrays["segment"] + seg_off[i] for i, p in enumerate(parts)])
+        val = [int(v + rec_off[i]) for i, p in enumerate(parts) for v in p.val_recordings()]
+        manifest = {
+            **{k: first[k] for k in (*_COMPATIBLE, "label_times", "frame_rate_hz", "format_version") if k in first},
+            "name": "+".join(str(p.manifest.get("name", p.root.name)) for p in parts),
+            "parts": [str(p.root) for p in parts],
+            "recordings": [r for p in parts for r in p.manifest.get("recordings", [])],
+            "num_frames": int(sum(len(p) for p in parts)),
+            "split": {"by": "recording", "val_recordings": val},
+        }
+        frames = ConcatFrames([p.frames for p in parts])
+        return cls(Path(roots[0]), manifest, frames, arrays)  # type: ignore[arg-type]
 
     def __len__(self) -> int:
         return len(self.frames)

@@ -21,7 +21,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from inference_server.models.base import DrivingModel, ModelMetadata, save_checkpoint
 from inference_server.models.registry import CONFIGURATION_NAMES, build_model, default_metadata
@@ -41,7 +41,7 @@ class TrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     model: str
-    data: Path
+    data: list[Path] = Field(min_length=1, description="dataset directories, trained on as one")
     out: Path = Path("runs/train")
     epochs: int = Field(default=10, ge=1)
     batch_size: int = Field(default=32, ge=1)
@@ -71,6 +71,11 @@ class TrainConfig(BaseModel):
         default=8, ge=1, description="windows per run of consecutive windows sharing frames (1 = independent windows)"
     )
     progress: bool = True
+
+    @field_validator("data", mode="before")
+    @classmethod
+    def _one_or_many(cls, v):
+        return [v] if isinstance(v, str | Path) else v
 
 
 def _distributed() -> tuple[int, int, int]:
@@ -252,7 +257,7 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed + rank)
-    ds = LabelledDataset.open(cfg.data)
+    ds = LabelledDataset.open_all(cfg.data)
     out = Path(cfg.out)
     last_path, best_path = out / "last.pt", out / "best.pt"
 
@@ -276,7 +281,7 @@ def train(cfg: TrainConfig) -> dict:
     train_ends = ds.window_ends("train", c)
     val_ends = ds.window_ends("val", c)
     if len(train_ends) == 0:
-        raise UsageError(f"{cfg.data}: no complete {c}-frame training windows")
+        raise UsageError(f"{', '.join(map(str, cfg.data))}: no complete {c}-frame training windows")
     if cfg.val_limit and len(val_ends) > cfg.val_limit:
         val_ends = val_ends[np.linspace(0, len(val_ends) - 1, cfg.val_limit).astype(int)]
 
@@ -324,7 +329,7 @@ def train(cfg: TrainConfig) -> dict:
 
     recipe = {
         "recipe": f"{cfg.optimizer} lr={cfg.lr} {cfg.schedule} bs={cfg.batch_size} bf16={cfg.bf16}",
-        "dataset": str(ds.manifest.get("name", Path(cfg.data).name)),
+        "dataset": str(ds.manifest.get("name", ds.root.name)),
         "train_windows": len(train_ends),
         "seed": cfg.seed,
     }

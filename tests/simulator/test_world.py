@@ -78,3 +78,24 @@ def test_parse_size_rejects_junk(text):
 @given(st.integers(1, 65535))
 def test_parse_hostport_roundtrip(port):
     assert parse_hostport(f"localhost:{port}") == ("localhost", port)
+
+
+def test_fork_runs_ahead_without_touching_the_world():
+    sim = Simulator(SimConfig(), seed=3)
+    expert = ExpertDriver(sim.track, sim.config.vehicle)
+    st = sim.reset(progress=500.0)
+    for _ in range(30):
+        st = sim.step(*expert.control(st))
+    before = (sim.time, sim.frame, st.position.copy(), st.total_distance)
+    ahead = sim.fork()
+    fst = ahead.state
+    for _ in range(120):
+        fst = ahead.step(*expert.control(fst))
+    assert fst.total_distance > before[3] + 50  # the fork drove on
+    assert (sim.time, sim.frame) == before[:2] and np.array_equal(sim.state.position, before[2])
+    # and the world, stepped the same way, follows the fork's path exactly (same physics, same state)
+    expert.reset()
+    st = sim.state
+    for _ in range(120):
+        st = sim.step(*expert.control(st))
+    assert np.allclose(st.position, fst.position) and st.total_distance == fst.total_distance

@@ -1,0 +1,100 @@
+"""DAgger: fork labels equal the path the expert really drives; a dagger dataset trains together
+with other data; datasets that disagree are refused by name."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol.errors import UsageError
+from simulator.expert import ExpertDriver
+from simulator.world import SimConfig, Simulator
+from training.dagger import DaggerConfig, dagger, expert_label
+from training.dataset import ConcatFrames, LabelledDataset, synthetic_dataset
+from training.train import TrainConfig, train
+
+SHIPPED = Path(__file__).resolve().parents[2] / "inference_server" / "checkpoints" / "bezier_no3d.pt"
+
+
+def test_fork_label_is_the_path_the_expert_then_drives():
+    sim = Simulator(SimConfig(), seed=1)
+    expert = ExpertDriver(sim.track, sim.config.vehicle)
+    st = sim.reset(progress=900.0, lateral=1.5, heading=0.05, speed=35.0)  # off the line: a recovery
+    for _ in range(20):
+        st = sim.step(*expert.control(st))
+    label = expert_label(sim, ExpertDriver(sim.track, sim.config.vehicle), 1.4, 60)
+    assert np.allclose(label["positions"][0], 0.0, atol=1e-6)
+    # now really drive on with a fresh expert and express the path in the ego frame at the label's instant
+    f = st.forward[[0, 2]]
+    axes = np.stack([f, [f[1], -f[0]]], 1)
+    origin, t0 = st.xz.copy(), st.time
+    expert.reset()
+    times, ego = [0.0], [np.zeros(2)]
+    while st.time - t0 < 1.4 - 1e-9:
+        st = sim.step(*expert.control(st))
+        times.append(st.time - t0)
+        ego.append((st.xz - origin) @ axes)
+    want = np.stack([np.interp(np.linspace(0, 1.4, 60), times, np.asarray(ego)[:, k]) for k in range(2)], 1)
+    travelled = float(np.linalg.norm(want[-1]))
+    assert travelled > 40  # it really drove ~50 m
+    assert np.abs(label["positions"] - want).max() < 0.05  # cubic vs linear interpolation of the same path
+    speed = np.linalg.norm(label["velocities"], axis=1)
+    assert abs(speed[-1] - st.speed) < 0.5
+
+
+def test_concat_frames_reads_like_one_array():
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, 255, (7, 2, 3, 3), np.uint8), rng.integers(0, 255, (5, 2, 3, 3), np.uint8)
+    both = ConcatFrames([a, b])
+    ref = np.concatenate([a, b])
+    idx = rng.integers(0, 12, 40)
+    assert len(both) == 12 and both.shape == ref.shape
+    assert np.array_equal(both[idx], ref[idx]) and np.array_equal(both[np.int64(8)], ref[8])
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="shipped checkpoint missing")
+def test_dagger_dataset_trains_together_with_expert_data(tmp_path):
+    out = tmp_path / "dg"
+    manifest = dagger(DaggerConfig(checkpoint=SHIPPED, out=out, sessions=2, seconds=1.0, seed=4, progress=False))
+    assert manifest["num_frames"] == 120 and manifest["counts"] == {"train": 60, "val": 60}
+    ds = LabelledDataset.open(out)
+    assert np.allclose(ds.arrays["positions"][:, 0], 0.0, atol=1e-5)
+    steps = np.diff(ds.arrays["positions"], axis=1)  # consecutive label points ≈ speed × Δt apart
+    gap = np.linalg.norm(steps, axis=2).mean(1)
+    assert np.allclose(gap, ds.arrays["speed"] * 1.4 / 59, rtol=0.25, atol=0.3)
+    info = manifest["recording_metadata"]
+    assert sum(r["model_frames"] for r in info) > 0
+
+    # a synthetic dataset with the same shape of labels, read with the dagger data as one
+    other = synthetic_dataset(tmp_path / "syn", num_recordings=2, frames_per_recording=40, seed=1)
+    mf = json.loads((other / "manifest.json").read_text())
+    mf["frame_rate_hz"] = manifest["frame_rate_hz"]
+    (other / "manifest.json").write_text(json.dumps(mf))
+    both = LabelledDataset.open_all([other, out])
+    assert len(both) == 200
+    assert both.val_recordings() == [1, 3]  # each part keeps its own split, renumbered
+    assert len(np.unique(both.arrays["segment"])) == len(np.unique(ds.arrays["segment"])) + 2
+    s = train(
+        TrainConfig(model="bezier_no3d", data=[other, out], out=tmp_path / "t", epochs=1, max_steps=2,
+                    batch_size=8, train_limit=16, val_limit=8, progress=False)
+    )  # fmt: skip
+    assert len(s["step_losses"]) == 2 and all(math.isfinite(v) for v in s["step_losses"])
+
+
+def test_datasets_that_disagree_are_refused(tmp_path):
+    a = synthetic_dataset(tmp_path / "a", num_recordings=2, frames_per_recording=10)
+    b = synthetic_dataset(tmp_path / "b", num_recordings=2, frames_per_recording=10, horizon_s=2.0)
+    with pytest.raises(UsageError, match="horizon_s"):
+        LabelledDataset.open_all([a, b])
+
+
+def test_dagger_refuses_bad_input(tmp_path):
+    with pytest.raises(UsageError, match="does not exist"):
+        dagger(DaggerConfig(checkpoint=tmp_path / "none.pt", out=tmp_path / "o", progress=False))
+    if SHIPPED.is_file():
+        with pytest.raises(UsageError, match="no training session"):
+            dagger(DaggerConfig(checkpoint=SHIPPED, out=tmp_path / "o", sessions=1, val_sessions=1, progress=False))

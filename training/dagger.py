@@ -1,0 +1,232 @@
+"""``deepracing dagger CKPT --out DIR``: labelled frames from the states the model itself drives into.
+
+Behaviour cloning only shows the model the expert's states; a model that drifts sees frames it
+never trained on and drifts further (compounding errors). DAgger (Ross, Gordon & Bagnell 2011)
+fixes the state distribution: the model drives, and each frame is labelled with what the expert
+would do from there. The simulator makes the label exact: a fork of the world is driven by the
+expert for the label horizon, and its path (positions, velocities in the ego frame at the frame's
+time) is the label — the same quantities `deepracing label` derives from recordings.
+
+When the car's footprint gets ``takeover_m`` outside the limits the expert takes the wheel for
+``takeover_s`` (those frames are labelled too: they are the recoveries the model needs); a car
+``crash_m`` outside is put back on the line (a new segment, so no window straddles the jump).
+The output is a dataset directory in training.dataset's format; train on it together with the
+expert data (``deepracing train MODEL --data EXPERT_DS DAGGER_DS``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from protocol.errors import UsageError
+
+
+class DaggerConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    checkpoint: Path
+    out: Path
+    track: str = "builtin"
+    sessions: int = Field(default=4, ge=1)
+    seconds: float = Field(default=60.0, gt=0, description="simulated seconds per session")
+    seed: int = 0
+    speed_min: float = Field(default=0.85, gt=0, description="smallest expert speed scale (labels, takeovers)")
+    speed_max: float = Field(default=1.0, gt=0)
+    expert_share: float = Field(default=0.0, ge=0, le=1, description="share of 1-s blocks the expert drives (β)")
+    takeover_m: float = Field(default=0.5, ge=0, description="footprint this far outside the limits: expert drives")
+    takeover_s: float = Field(default=1.5, gt=0)
+    crash_m: float = Field(default=6.0, gt=0, description="this far outside: reset onto the racing line")
+    colour_jitter: float = Field(default=0.15, ge=0, le=0.5)
+    val_sessions: int = Field(default=1, ge=0, description="sessions held out for validation")
+    gamma_s: float = 0.3
+    min_lookahead_m: float = 6.0
+    speed_scale: float = 1.0
+    progress: bool = True
+
+
+def session_look(cfg: DaggerConfig, index: int) -> dict:
+    """Per-session variation, deterministic from the seed (as `deepracing collect` draws it)."""
+    rng = np.random.default_rng([cfg.seed, index, 11])
+    return {
+        "speed_scale": float(rng.uniform(cfg.speed_min, cfg.speed_max))
+        if cfg.speed_max > cfg.speed_min
+        else cfg.speed_min,
+        "start_fraction": float(rng.uniform(0, 1)),
+        "brightness": float(rng.uniform(0.8, 1.2)) if cfg.colour_jitter > 0 else 1.0,
+        "colour_jitter": cfg.colour_jitter,
+        "sim_seed": int(rng.integers(0, 2**31 - 1)),
+    }
+
+
+def expert_label(sim, expert, horizon_s: float, num_points: int) -> dict[str, np.ndarray]:
+    """What the expert would drive from the world as it is now: positions and velocities (K, 2) in
+    the ego frame at this instant (x forward, y left, origin the car), the expert's command now."""
+    from scipy.interpolate import CubicSpline
+
+    st = sim.state
+    ahead = sim.fork()
+    expert.reset()
+    command = expert.control(st)
+    frames = math.ceil(horizon_s / sim.dt) + 1
+    t = np.empty(frames + 1)
+    xz = np.empty((frames + 1, 2))
+    vel = np.empty((frames + 1, 2))
+    fst = st
+    for k in range(frames + 1):
+        if k:
+            fst = ahead.step(*expert.control(fst))
+        t[k] = fst.time - st.time
+        xz[k] = fst.xz
+        vel[k] = fst.velocity[[0, 2]]
+    f = st.forward[[0, 2]]
+    left = np.array([f[1], -f[0]])
+    axes = np.stack([f, left], 1)  # world (x, z) → ego (forward, left)
+    times = np.linspace(0.0, horizon_s, num_points)
+    pos = CubicSpline(t, (xz - st.xz) @ axes)(times)
+    v = CubicSpline(t, vel @ axes)(times)
+    return {"positions": pos.astype(np.float32), "velocities": v.astype(np.float32), "controls": np.array(command)}
+
+
+def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
+    """One session of model driving with expert labels; returns its arrays and summary."""
+    import torch
+
+    from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot
+    from simulator.expert import ExpertConfig, ExpertDriver
+    from simulator.track import load_track
+    from simulator.world import LookConfig, SimConfig, Simulator
+
+    md = model.metadata
+    var = session_look(cfg, index)
+    track = load_track(cfg.track)
+    look = LookConfig(brightness=var["brightness"], colour_jitter=var["colour_jitter"])
+    frame_rate = float(md.extra.get("frame_rate_hz", 60.0))
+    sim = Simulator(SimConfig(track=cfg.track, frame_rate=frame_rate, look=look), seed=var["sim_seed"], track=track)
+    expert_cfg = ExpertConfig(speed_scale=var["speed_scale"])
+    driver = ExpertDriver(track, sim.config.vehicle, expert_cfg)  # takes the wheel on takeovers
+    labeller = ExpertDriver(track, sim.config.vehicle, expert_cfg)  # drives the forks
+    pilot = TrajectoryPilot(
+        md,
+        sim.config.vehicle,
+        ClosedLoopConfig(
+            checkpoint=cfg.checkpoint, gamma_s=cfg.gamma_s, min_lookahead_m=cfg.min_lookahead_m,
+            speed_scale=cfg.speed_scale,
+        ),
+    )  # fmt: skip
+    rng = np.random.default_rng([cfg.seed, index, 13])
+    c, k_points = md.context_length, md.num_waypoints
+    st = sim.reset(progress=var["start_fraction"] * track.length, speed=None)
+    window: list[np.ndarray] = []
+    out: dict[str, list] = {
+        k: [] for k in ("frames", "positions", "velocities", "controls", "speed", "time", "segment")
+    }
+    segment, expert_until, block_expert = 0, -1.0, False
+    takeovers = resets = model_frames = 0
+    steps = round(cfg.seconds * frame_rate)
+    block = max(1, round(frame_rate))
+    for step in range(steps):
+        img = sim.render(md.image_width, md.image_height)
+        label = expert_label(sim, labeller, md.horizon_s, k_points)
+        for key, val in (("frames", img), ("speed", st.speed), ("time", st.time), ("segment", segment)):
+            out[key].append(val)
+        for key in ("positions", "velocities", "controls"):
+            out[key].append(label[key])
+        window.append(img)
+        del window[:-c]
+        if step % block == 0:
+            block_expert = bool(rng.random() < cfg.expert_share)
+        if block_expert or st.time < expert_until:
+            cmd = driver.control(st)
+        else:
+            frames = window if len(window) == c else [window[0]] * (c - len(window)) + window
+            with torch.no_grad():
+                pred = model(model.normalise(torch.from_numpy(np.stack(frames)[None])))[0].numpy()
+            cmd = pilot.control(pred, st.speed, st.yaw_rate, 1.0 / frame_rate)
+            model_frames += 1
+        st = sim.step(*cmd)
+        outside = float(track.distance_outside(sim.footprint(st)).max())
+        if outside > cfg.crash_m:
+            st = sim.reset(progress=float(rng.uniform(0, track.length)))
+            driver.reset()
+            window.clear()
+            segment += 1
+            resets += 1
+            expert_until = st.time + cfg.takeover_s  # get going again on the line before the model drives
+        elif outside > cfg.takeover_m and st.time >= expert_until:
+            driver.reset()
+            expert_until = st.time + cfg.takeover_s
+            takeovers += 1
+        if bar is not None:
+            bar.update(1)
+    arrays = {k: np.asarray(v) for k, v in out.items()}
+    summary = {
+        "session": index, **var, "frames": steps, "model_frames": model_frames, "takeovers": takeovers,
+        "resets": resets, "distance_m": float(st.total_distance),
+    }  # fmt: skip
+    return {"arrays": arrays, "summary": summary}
+
+
+def dagger(cfg: DaggerConfig) -> dict:
+    """All sessions → one dataset directory; returns its manifest."""
+    import json
+
+    import torch
+
+    from inference_server.models.registry import load_checkpoint
+    from protocol import bezier
+    from training.dataset import write_dataset
+
+    if not cfg.checkpoint.is_file():
+        raise UsageError(f"checkpoint {cfg.checkpoint} does not exist")
+    if cfg.speed_max < cfg.speed_min:
+        raise UsageError("--speed-max must be >= --speed-min")
+    if cfg.val_sessions >= cfg.sessions and cfg.val_sessions:
+        raise UsageError(f"--val-sessions {cfg.val_sessions} leaves no training session of {cfg.sessions}")
+    model = load_checkpoint(cfg.checkpoint)
+    if model.metadata.output == "controls":
+        raise UsageError("DAgger labels trajectories: give a waypoint or Bézier model, not an end-to-end one")
+    torch.set_num_threads(1)
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        rate = float(model.metadata.extra.get("frame_rate_hz", 60.0))
+        bar = tqdm(total=cfg.sessions * round(cfg.seconds * rate), desc="dagger", unit="frame")
+    per = [dagger_session(model, cfg, i, bar) for i in range(cfg.sessions)]
+    if bar is not None:
+        bar.close()
+    md = model.metadata
+    names = [f"dagger-{cfg.seed:03d}-{i:03d}" for i in range(cfg.sessions)]
+    val = list(range(cfg.sessions - cfg.val_sessions, cfg.sessions))
+    cat = {k: np.concatenate([p["arrays"][k] for p in per]) for k in per[0]["arrays"]}
+    offs = np.cumsum([0] + [int(p["arrays"]["segment"].max()) + 1 for p in per])
+    rec = np.concatenate([np.full(len(p["arrays"]["speed"]), i, np.int32) for i, p in enumerate(per)])
+    arrays = {
+        "positions": cat["positions"],
+        "velocities": cat["velocities"],
+        "bezier": bezier.fit(cat["positions"].astype(np.float64), md.bezier_order).astype(np.float32),
+        "controls": cat["controls"].astype(np.float32),
+        "speed": cat["speed"].astype(np.float32),
+        "session_time": cat["time"].astype(np.float64),
+        "recording": rec,
+        "segment": np.concatenate([p["arrays"]["segment"] + offs[i] for i, p in enumerate(per)]).astype(np.int32),
+    }
+    manifest = {
+        "name": Path(cfg.out).name,
+        "source": "deepracing dagger",
+        "policy": str(cfg.checkpoint),
+        "recordings": names,
+        "recording_frames": [len(p["arrays"]["speed"]) for p in per],
+        "recording_metadata": [p["summary"] for p in per],
+        "horizon_s": md.horizon_s,
+        "label_times": "linspace(0, horizon_s, num_points)",
+        "frame_rate_hz": float(md.extra.get("frame_rate_hz", 60.0)),
+        "split": {"by": "recording", "val_recordings": val, "val_names": [names[i] for i in val]},
+        "counts": {"train": int(np.sum(~np.isin(rec, val))), "val": int(np.sum(np.isin(rec, val)))},
+    }
+    write_dataset(cfg.out, cat["frames"], arrays, manifest)
+    return json.loads((Path(cfg.out) / "manifest.json").read_text())
