@@ -184,24 +184,36 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
     report = {"summary": summary, "runs": runs, "config": json.loads(cfg.model_dump_json())}
     cfg.out.mkdir(parents=True, exist_ok=True)
     (cfg.out / "report.json").write_text(json.dumps(report, indent=2))
-    _plot(cfg.out, runs, model.metadata)
+    _plot(cfg.out, runs, cfg.track)
     return report
 
 
-def _plot(out: Path, runs: list[dict], md) -> None:
+def _plot(out: Path, runs: list[dict], track_spec: str) -> None:
+    """The driven paths over the track's limits (a crash marked ×) and speed against time."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from simulator.track import load_track
+
+    track = load_track(track_spec)
     fig, ax = plt.subplots(1, 2, figsize=(12, 5))
+    for limit in (track.left_limit, track.right_limit):
+        xy = np.vstack([limit, limit[:1]])
+        ax[0].plot(xy[:, 0], xy[:, 1], color="0.6", lw=0.8)
+    rl = np.vstack([track.raceline.xy, track.raceline.xy[:1]])
+    ax[0].plot(rl[:, 0], rl[:, 1], color="0.8", lw=0.6, ls="--", label="racing line")
     for r in runs:
         tr = np.asarray(r["trace"])
         if len(tr):
-            ax[0].plot(tr[:, 1], tr[:, 2], lw=1, label=f"run {r['summary']['run']}")
-            ax[1].plot(tr[:, 0], tr[:, 3], lw=1)
+            (line,) = ax[0].plot(tr[:, 1], tr[:, 2], lw=1.2, label=f"run {r['summary']['run']}")
+            if r["summary"].get("crashed"):
+                ax[0].plot(tr[-1, 1], tr[-1, 2], "x", color=line.get_color(), ms=10, mew=2)
+            ax[1].plot(tr[:, 0], tr[:, 3], lw=1, color=line.get_color())
     ax[0].set_aspect("equal", adjustable="datalim")
-    ax[0].set_title("path (world x, z)")
+    ax[0].legend(loc="best", fontsize=8)
+    ax[0].set_title(f"path on {track.name} (world x, z; × = crash)")
     ax[1].set_xlabel("time (s)")
     ax[1].set_ylabel("speed (m/s)")
     fig.tight_layout()
