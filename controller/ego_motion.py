@@ -15,6 +15,23 @@ import numpy as np
 from protocol.messages import Telemetry
 
 
+def ego_speed(t: Telemetry) -> float:
+    """The car's speed (m/s) at the telemetry's own frame: |world velocity| of the motion packet.
+
+    ``Telemetry.speed`` is the car-telemetry packet's integer km/h (±0.14 m/s) and, because the game
+    sends the motion packet of a frame first, it is the *previous* frame's value when the Telemetry is
+    emitted; the motion packet's float velocity is exact and belongs to the same frame as the pose
+    (measured in the lockstep demo: 21.389 vs 21.551 m/s, which moved pure pursuit's lookahead sample
+    and flipped bang-bang decisions against the in-process evaluation). A source that does not fill
+    the velocity (all zeros while ``speed`` says the car moves) falls back to ``speed``.
+    """
+    v = t.velocity
+    speed = math.sqrt(v.x * v.x + v.y * v.y + v.z * v.z)
+    if not math.isfinite(speed) or (speed == 0.0 and t.speed > 0.0):
+        return float(t.speed)
+    return speed
+
+
 def arc_displacement(speed: float, yaw_rate: float, dt: float) -> tuple[float, float, float]:
     """(dx, dy, dθ) of the car's new pose in its old frame after ``dt`` s at constant speed and yaw rate.
 

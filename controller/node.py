@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.config import ControllerSettings
-from controller.ego_motion import YawRateEstimator
+from controller.ego_motion import YawRateEstimator, ego_speed
 from controller.failsafe import FailSafeRules
 from controller.pure_pursuit_control import PursuitParams, control
 from controller.speed_law import BangBang, PiSpeed, SpeedLaw
@@ -288,7 +288,7 @@ class ControllerNode:
         if self.s.compensate_latency and not self.s.lockstep:  # a lockstep world did not move meanwhile
             ref = msg.capture_time_ns if self.s.age_reference == "capture" else pred.received_ns
             latency_s = max(0.0, (now - ref) / 1e9)
-        c = control(pred.points, msg.horizon_s, tel.speed, self.params, self.speed_law, yaw_rate, latency_s, dt)
+        c = control(pred.points, msg.horizon_s, ego_speed(tel), self.params, self.speed_law, yaw_rate, latency_s, dt)
         up = msg.timing  # the server's stages travel on; controller_ms and total_ms are stamped at send
         return Command(
             car_id=self.s.car,

@@ -75,9 +75,10 @@ def register(subparsers) -> None:
     p.add_argument("--car", default="0", help="car id (default 0)")
     p.add_argument(
         "--screen-size",
-        default="200x66",
+        default=None,
         metavar="WxH",
-        help="simulator screen; the default is the model's input size, as in training collection",
+        help="simulator screen (default: the checkpoint's input size, which is how training collection renders; "
+        "another size is shrunk by the agent, and the model then sees another camera geometry)",
     )
     p.add_argument("--accel", default=None, help="server inference path (default: the server's auto choice)")
     p.add_argument("--server-threads", type=int, default=None, help="server torch threads")
@@ -390,6 +391,18 @@ def steps_per_model_frame(path: Path, sim_rate_hz: float = 60.0) -> int:
     return max(1, round(sim_rate_hz / rate))
 
 
+def model_screen_size(path: Path) -> str:
+    """``WxH`` of the model's input: the simulator renders at it natively, as training collection does.
+
+    The renderer keeps square pixels and a fixed horizontal field of view, so a 1280×720 screen shrunk
+    to 200×66 is a different picture (taller vertical field of view, horizon elsewhere) from a native
+    200×66 render — the frames the model was trained on."""
+    from inference_server.models.base import read_metadata
+
+    m = read_metadata(path)
+    return f"{m.image_width}x{m.image_height}"
+
+
 def pick_checkpoint() -> tuple[Path, str]:
     """The shipped checkpoint; until one is shipped, the newest one our pipeline made under runs/ (said so)."""
     from inference_server.config import default_checkpoint
@@ -422,6 +435,8 @@ def build_roles(args, endpoint: str, instance: str, udp_port: int, log_dir: Path
         str(args.laps),
         "--screen",
         instance,
+        "--screen-size",
+        args.screen_size or model_screen_size(args.checkpoint),
         "--joystick",
         instance,
         "--udp",
