@@ -159,7 +159,7 @@ class Agent:
             car_id=s.car,
             frame_id=self.frames,
             capture_time_ns=f.capture_time_ns,
-            session_time=self.clock.estimate(f.capture_time_ns),
+            session_time=self._session_time(f),
             width=w,
             height=h,
             encoding=s.encoding,
@@ -191,6 +191,17 @@ class Agent:
             )
         self.frames += 1
         return True
+
+    def _session_time(self, f) -> float | None:
+        """The game session time of a frame: the source's own stamp where it has one (the simulator's
+        screen carries the exact simulation time of the frame it shows), else the clock sync's estimate.
+
+        The estimate assumes the game runs on the wall clock; a lockstep simulator does not (it waits
+        for each command), so there only the stamp lets the controller pair a prediction with the
+        telemetry of the same frame."""
+        if f.source_time is not None:
+            return float(f.source_time)
+        return self.clock.estimate(f.capture_time_ns)
 
     def run(self, seconds: float | None = None, max_frames: int | None = None) -> None:
         """Capture until stopped (signal, ``stop()``, a finished file source, or the limits)."""

@@ -56,6 +56,11 @@ def register(subparsers) -> None:
         help="drive a lockstep simulator (deepracing sim --lockstep): exactly one command per prediction",
     )
     p.add_argument("--lockstep-idle-ms", type=float, help="lockstep: safe command after this long without one")
+    p.add_argument(
+        "--lockstep-telemetry-wait-ms",
+        type=float,
+        help="lockstep: wait this long for the telemetry of a prediction's frame (default 50)",
+    )
     p.add_argument("--tick-hz", type=float, help="least command rate between predictions (default 60)")
     p.add_argument("--status-interval", type=float, dest="status_interval_s", help="seconds between status lines")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
@@ -85,6 +90,7 @@ _FLAGS = (
     "tick_hz",
     "lockstep",
     "lockstep_idle_ms",
+    "lockstep_telemetry_wait_ms",
     "status_interval_s",
 )
 
@@ -141,7 +147,12 @@ def _run(args: argparse.Namespace) -> int:
     st = node.stats
     print(
         f"deepracing controller: stopped after {st.commands} commands ({st.safe} safe), {st.predictions} predictions, "
-        f"{st.telemetry} telemetry messages, {st.bad_messages} malformed, {st.errors} unfollowable",
+        f"{st.telemetry} telemetry messages, {st.bad_messages} malformed, {st.errors} unfollowable"
+        + (
+            f", {st.telemetry_waits} waited for their frame's telemetry ({st.telemetry_late} in vain)"
+            if settings.lockstep
+            else ""
+        ),
         flush=True,
     )
     return 0

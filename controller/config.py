@@ -75,6 +75,12 @@ class ControllerSettings(LayeredSettings):
         description="lockstep: with no prediction for this long, one safe command advances the world "
         "(the server needs C frames before its first prediction; keep it under the server's 0.5 s gap limit)",
     )
+    lockstep_telemetry_wait_ms: float = Field(
+        default=50.0,
+        ge=0,
+        description="lockstep: wait this long after a prediction for the telemetry of its frame (same session "
+        "time) before following it with older telemetry",
+    )
     tick_hz: float = Field(
         default=60.0, ge=1, le=1000, description="a command is sent on every prediction and at least this often"
     )

@@ -18,7 +18,11 @@ Lockstep (``lockstep = true``, for ``deepracing sim --lockstep``, where every jo
 advances the world): exactly one command per prediction, no ticks, no age limits and no latency
 compensation — the simulated world waits for the loop, so wall-clock age means nothing there. Only
 when no prediction came for ``lockstep_idle_ms`` (the server is still filling its first window of
-C frames, or a frame was dropped) does a safe command advance the world, brake on.
+C frames, or a frame was dropped) does a safe command advance the world, brake on. Each prediction
+is followed with the telemetry of its own frame (session time ≥ the frame's, which the agent takes
+from the simulator's stamp): telemetry and frames travel different paths, and on a busy host the
+frame's prediction can overtake the frame's telemetry; the loop then waits for it (at most
+``lockstep_telemetry_wait_ms``) instead of pursuing with the previous frame's speed and yaw rate.
 """
 
 from __future__ import annotations
@@ -76,6 +80,8 @@ class Stats:
     no_server: int = 0
     waiting: int = 0
     errors: int = 0
+    telemetry_waits: int = 0  # lockstep: predictions that came before their frame's telemetry
+    telemetry_late: int = 0  # lockstep: ... and were followed with older telemetry after the wait
 
 
 class ControllerNode:
@@ -183,6 +189,8 @@ class ControllerNode:
             self.yaw.update(msg)
             self._telemetry, self._telemetry_ns = msg, now
             self.stats.telemetry += 1
+        if self.s.lockstep:  # a prediction may be waiting for exactly this frame's telemetry
+            self._wake.set()
 
     def _on_server_liveliness(self, sample) -> None:
         import zenoh
@@ -205,6 +213,8 @@ class ControllerNode:
         period_ns = int(1e9 / self.s.tick_hz)
         lockstep = self.s.lockstep
         idle_ns = int(self.s.lockstep_idle_ms * 1e6)
+        tel_wait_ns = int(self.s.lockstep_telemetry_wait_ms * 1e6)
+        waiting_since: int | None = None  # lockstep: a new prediction waits for its frame's telemetry
         last_pub = 0
         last_reason: str | None = "start"
         last_control: tuple[int, float] | None = None  # (monotonic ns, telemetry session time)
@@ -224,6 +234,8 @@ class ControllerNode:
             if lockstep:
                 # only new predictions matter, or the idle limit (wake now and then for stop/status too)
                 wake_at = min(now + 250_000_000, last_pub + idle_ns)
+                if waiting_since is not None:
+                    wake_at = min(wake_at, waiting_since + tel_wait_ns)
             else:
                 wake_at = last_pub + period_ns
                 if pred is not None:
@@ -243,6 +255,21 @@ class ControllerNode:
             reason = self.rules.reason(
                 now, servers, None if pred is None else (pred.msg.capture_time_ns, pred.received_ns), tel_ns
             )
+            if lockstep and new_pred and pred is not None and not _telemetry_of_frame(pred.msg, tel):
+                if waiting_since is None:
+                    waiting_since = now
+                    self.stats.telemetry_waits += 1
+                if now - waiting_since < tel_wait_ns:
+                    with self._lock:  # keep it pending unless a newer prediction replaced it meanwhile
+                        self._new_pred = self._new_pred or self._pred is pred
+                    continue
+                self.stats.telemetry_late += 1
+                log.warning(
+                    "lockstep: no telemetry of frame %s after %g ms; following it with older telemetry",
+                    pred.msg.frame_id,
+                    self.s.lockstep_telemetry_wait_ms,
+                )
+            waiting_since = None
             if lockstep:
                 if not new_pred:
                     if now - last_pub < idle_ns:
@@ -352,7 +379,7 @@ class ControllerNode:
         ms = np.array(self._controller_ms) if self._controller_ms else np.zeros(1)
         log.info(
             "car %s: %.1f cmd/s, %.1f pred/s, servers %d, safe %d (stale %d, no server %d, waiting %d), "
-            "controller p50 %.2f ms p99 %.2f ms",
+            "controller p50 %.2f ms p99 %.2f ms%s",
             self.s.car,
             (st.commands - c0) / span,
             (st.predictions - p0) / span,
@@ -363,8 +390,19 @@ class ControllerNode:
             st.waiting,
             float(np.percentile(ms, 50)),
             float(np.percentile(ms, 99)),
+            f", waited for telemetry {st.telemetry_waits} (late {st.telemetry_late})" if self.s.lockstep else "",
         )
         return t, st.commands, st.predictions
+
+
+def _telemetry_of_frame(pred: Prediction, tel: Telemetry | None, tolerance_s: float = 1e-3) -> bool:
+    """Is ``tel`` from the prediction's frame or later? Unknown frame time (no stamp): yes.
+
+    The packet's session time is float32 (≈ 2e-5 s at 300 s), the frame's float64; frames are 16.7 ms
+    apart, so a millisecond tells them apart with room to spare."""
+    if pred.session_time is None:
+        return True
+    return tel is not None and tel.session_time >= pred.session_time - tolerance_s
 
 
 def open_session(settings: ControllerSettings):

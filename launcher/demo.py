@@ -457,6 +457,8 @@ def build_roles(args, endpoint: str, instance: str, udp_port: int, log_dir: Path
         args.car,
         "--frame-source",
         f"sim:{instance}",
+        "--frame-size",
+        model_screen_size(args.checkpoint),  # what the server accepts (it rejects other sizes)
         "--udp-port",
         str(udp_port),
         "--joystick",

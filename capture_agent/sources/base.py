@@ -16,7 +16,7 @@ class CapturedFrame:
     image: np.ndarray  # target-size RGB uint8: ``out`` if the caller gave one, else a fresh array
     capture_time_ns: int  # agent monotonic clock when the grab started
     source_index: int  # the source's own frame number (sim frame counter, video frame, file index)
-    source_time: float | None = None  # the source's own clock if it has one (sim time)
+    source_time: float | None = None  # the game session time if the source knows it (the sim: its sim time)
 
 
 class FrameSource(ABC):

@@ -121,6 +121,10 @@ def test_agent_subprocess_publishes_records_and_drives_the_joystick(tmp_path: Pa
     assert final["frames_skipped"] <= max(3, 0.1 * final["frames"]), final
     with_time = [m.session_time for m, _ in frames if m.session_time is not None]
     assert with_time and all(b >= a - 1e-3 for a, b in itertools.pairwise(with_time))
+    # a simulator frame carries the simulation time stamped on it (frame n is written at (n - 1) / 60 s),
+    # not the clock sync's wall-clock estimate: a lockstep world's clock does not follow the wall clock
+    assert len(with_time) == len(frames)
+    assert [m.session_time for m, _ in frames] == pytest.approx([(s - 1) / 60 for s in stamps], abs=1e-9)
     tel = list(rec.telemetry())
     assert len(tel) == len(got["telemetry"]) or len(got["telemetry"]) >= len(tel) - 2
     assert all(t.car_id == car for t in tel)

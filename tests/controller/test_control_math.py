@@ -9,7 +9,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from controller.ego_motion import YawRateEstimator, arc_displacement, dead_reckon
+from controller.ego_motion import YawRateEstimator, arc_displacement, dead_reckon, ego_speed
 from controller.failsafe import FailSafeRules
 from controller.pure_pursuit_control import PursuitParams, control, lookahead_distance, sample_prediction, track
 from controller.speed_law import BangBang, PiSpeed
@@ -189,6 +189,16 @@ def test_yaw_rate_resets_after_a_gap():
     est.update(_telemetry(0.0, 0.0))
     assert est.update(_telemetry(0.1, 1 / 60)) > 0
     assert est.update(_telemetry(0.5, 5.0)) == 0.0
+
+
+@given(st.floats(-90.0, 90.0), st.floats(-5.0, 5.0), st.floats(-90.0, 90.0), st.integers(0, 400))
+def test_speed_is_the_motion_packets_velocity_not_the_stale_integer_kmh(vx, vy, vz, kmh):
+    t = Telemetry(receive_time_ns=1, session_time=1.0, speed=kmh / 3.6, velocity=Vec3(x=vx, y=vy, z=vz))
+    v = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if v == 0.0 and kmh > 0:  # a source that does not fill the velocity: the packet's speed
+        assert ego_speed(t) == kmh / 3.6
+    else:
+        assert ego_speed(t) == pytest.approx(v, rel=1e-12, abs=0.0)
 
 
 def _plant(law, v_ref: float, seconds: float = 30.0, dt: float = 0.01) -> tuple[float, list[float]]:

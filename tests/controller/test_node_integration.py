@@ -368,3 +368,77 @@ def test_malformed_inputs_never_crash_the_controller(loop):
     last = out.strip().splitlines()[-1]
     counts = {m.group(2): int(m.group(1)) for m in re.finditer(r"(\d+) (malformed|unfollowable)", last)}
     assert counts["malformed"] == 6 and counts["unfollowable"] >= 5, last
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_follows_each_prediction_with_the_telemetry_of_its_frame(loop):
+    """A lockstep world's frame can reach the controller (as a prediction) before that frame's
+    telemetry: the command must wait for it and use its speed — the motion packet's velocity."""
+    import numpy as np
+
+    from controller.config import ControllerSettings
+    from controller.pure_pursuit_control import PursuitParams, control
+    from controller.speed_law import BangBang
+    from tests.controller.prediction_source import curve
+
+    loop._stop.set()  # this test feeds the telemetry itself, frame by frame
+    loop._tel.join(timeout=2)
+    p = loop.start_controller_quiet(
+        "--lockstep", "--no-watch-server", "--lockstep-idle-ms", "5000", "--lockstep-telemetry-wait-ms", "600"
+    )
+    tel_pub = loop.session.declare_publisher(keys.telemetry(loop.car))
+    pred_pub = loop.session.declare_publisher(keys.prediction(loop.car))
+    cps = curve("left", 40.0, 1.4, 7)
+    params = PursuitParams.from_settings(ControllerSettings())
+
+    def expected_steer(v: float) -> float:
+        return control(np.asarray(cps), 1.4, v, params, BangBang()).steer
+
+    def telemetry(t: float, v: float) -> None:
+        # Telemetry.speed deliberately disagrees: it is the car-telemetry packet's stale integer km/h
+        msg = Telemetry(
+            car_id=loop.car, receive_time_ns=time.monotonic_ns(), session_time=t, speed=10.0, velocity=Vec3(z=v)
+        )
+        tel_pub.put(msg.to_bytes())
+
+    def predict(frame: int, t: float) -> int:
+        pred = Prediction(
+            car_id=loop.car,
+            frame_id=frame,
+            capture_time_ns=time.monotonic_ns(),
+            session_time=t,
+            control_points=cps,
+            order=7,
+            horizon_s=1.4,
+            model_id="t",
+        )
+        sent = time.monotonic_ns()
+        pred_pub.put(pred.to_bytes())
+        return sent
+
+    def command_for(frame: int, timeout: float = 5.0):
+        return wait_for(lambda: next((c for c in loop.since(0) if c[1].source_frame_id == frame), None), timeout)
+
+    assert expected_steer(60.0) != pytest.approx(expected_steer(30.0), abs=1e-3)  # the speed shows in the steer
+    telemetry(1.0, 30.0)
+    time.sleep(0.3)
+    predict(1, 1.0)  # its frame's telemetry is there: followed at once
+    got = command_for(1)
+    assert got and not got[1].safe and got[1].steer == pytest.approx(expected_steer(30.0), abs=1e-9)
+    # frame 2's prediction overtakes frame 2's telemetry (and the float32 packet time is a hair early)
+    sent = predict(2, 1.0 + 1 / 60)
+    time.sleep(0.3)
+    assert not [c for c in loop.since(sent) if c[1].source_frame_id == 2], "followed with frame 1's telemetry"
+    t_tel = time.monotonic_ns()
+    telemetry(np.float32(1.0 + 1 / 60).item(), 60.0)
+    got = command_for(2)
+    assert got and got[1].steer == pytest.approx(expected_steer(60.0), abs=1e-9)
+    assert (got[0] - t_tel) / 1e6 < 200, "the waiting prediction is followed as soon as its telemetry comes"
+    # frame 3's telemetry never comes: after the wait limit it is followed with the latest there is
+    sent = predict(3, 1.0 + 2 / 60)
+    got = command_for(3)
+    assert got and got[1].steer == pytest.approx(expected_steer(60.0), abs=1e-9)
+    assert (got[0] - sent) / 1e6 >= 550
+    p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=10)
+    assert "2 waited for their frame's telemetry (1 in vain)" in out.strip().splitlines()[-1]

@@ -1,12 +1,20 @@
-"""THE closed-loop test: real processes on loopback — simulator (joystick driver, lockstep), agent,
+"""THE closed-loop tests: real processes on loopback — simulator (joystick driver, lockstep), agent,
 server (the shipped checkpoint) and controller, started by `deepracing demo` — and the controller
 drives the simulated car from the server's predictions through the agent's joystick backend.
 
-The shipped model does not finish a lap yet: in-process (evaluate-closedloop) it leaves the track
-≈ 1 km in, and through the real processes it leaves ≈ 170–195 m in (the difference between the two
-is not understood yet; see docs/models.md), after which the demo stops by itself. So this asserts
-what the real loop achieves today: model-driven commands (not fail-safe ones) with measured
-latencies, and the car following the start of the circuit for at least 120 m."""
+The real-process loop must be the loop `deepracing evaluate-closedloop` runs in-process (simulator
+rendering at model size every 1/60 s → model → controller.pure_pursuit_control.control):
+
+* the fast test records the real loop (agent ``--record``) and replays the recorded commands in an
+  in-process simulator: every frame the server got must be bit-identical to ``sim.render`` at the
+  model's size, and every command must be what the in-process law computes from that window and the
+  simulator's own speed. (It failed on both causes of the old 170–195 m vs ≈ 1 km gap: the demo's
+  simulator drew a 1280×720 screen that the agent squashed to 200×66 — mean pixel error 18 — and the
+  controller pursued with the car-telemetry packet's integer, one-frame-old km/h.)
+* the slow test drives until the car leaves the track and asks for a distance like the in-process
+  evaluation's over the same simulated time. The closed loop is chaotic (a 1e-9 difference in a
+  steering command moves an edge pixel a few frames later), so the bar is a share of it, not equality.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +23,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from inference_server.config import CHECKPOINT_DIR
@@ -30,14 +39,14 @@ def _shipped() -> Path | None:
         return None
 
 
-@pytest.mark.timeout(600)
-def test_controller_drives_the_car_from_the_servers_predictions_through_real_processes(tmp_path):
+def _need_checkpoint() -> Path:
     ckpt = _shipped()
     if ckpt is None:
         pytest.skip(f"no trained checkpoint shipped in {CHECKPOINT_DIR} yet: the closed loop needs a model that drives")
-    from simulator.track import load_track
+    return ckpt
 
-    lap_m = load_track("builtin").length
+
+def _demo(tmp_path: Path, ckpt: Path, sim_seconds: float, *extra: str, timeout_s: float = 560) -> dict:
     report, metrics = tmp_path / "report.json", tmp_path / "metrics.json"
     cmd = [
         sys.executable,
@@ -59,20 +68,127 @@ def test_controller_drives_the_car_from_the_servers_predictions_through_real_pro
         "--duration",
         "420",
         "--extra",
-        "sim:--max-time=200",  # simulated seconds: enough for a lap at the car's speed
+        f"sim:--max-time={sim_seconds:g}",  # simulated seconds
+        *extra,
     ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=560)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
     print(proc.stdout[-3000:])
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    r = json.loads(report.read_text())
-    sim = r["simulator_metrics"] or {}
+    return json.loads(report.read_text())
+
+
+def _replay(recording: Path, ckpt: Path):
+    """Yield (frame_id, recorded frame, in-process render, in-process state, recorded window or None,
+    first recorded command of that frame or None), stepping an in-process simulator once per recorded
+    command (lockstep: one joystick write = one simulator frame)."""
+    from protocol.recording import open_recording
+    from simulator.world import SimConfig, Simulator
+
+    events = sorted(open_recording(recording).events(("frame", "command")), key=lambda e: e[1])
+    sim = Simulator(SimConfig(track="builtin", frame_rate=60.0), seed=0)
+    st = sim.reset()
+    pending, first_cmd, window = [], {}, []
+    frames = []
+    for kind, _t, value in events:
+        if kind == "command":
+            pending.append(value)
+            if not value.safe and value.source_frame_id is not None:
+                first_cmd.setdefault(value.source_frame_id, value)
+        else:
+            frames.append((value, pending))
+            pending = []
+    from inference_server.models.base import read_metadata
+
+    md = read_metadata(ckpt)
+    for (meta, data), before in frames:
+        for c in before:
+            st = sim.step(c.steer, c.throttle, c.brake)
+        rec = np.frombuffer(data, np.uint8).reshape(meta.height, meta.width, 3)
+        window.append(rec)
+        del window[: -md.context_length]
+        full = list(window) if len(window) == md.context_length else None
+        yield meta.frame_id, rec, sim.render(md.image_width, md.image_height), st, full, first_cmd
+
+
+@pytest.mark.timeout(300)
+def test_the_real_loop_sees_and_steers_exactly_like_the_in_process_loop(tmp_path):
+    ckpt = _need_checkpoint()
+    import torch
+
+    from inference_server.models.registry import load_checkpoint
+
+    rec = tmp_path / "loop.mcap"
+    # eager: the server's model numerics equal the in-process forward (onnx/bf16 differ by ~1e-3)
+    r = _demo(tmp_path, ckpt, 5.0, "--accel", "eager", "--extra", f"agent:--record={rec}", timeout_s=240)
     # driven by predictions: most commands are not fail-safe ones, and each measured frame has a latency
-    assert r["commands"] > 150 and r["safe_commands"] < 0.2 * r["commands"], r
-    assert r["frames_measured"] > 150
-    summary = sim.get("summary", {})
-    print(
-        f"lap {lap_m:.0f} m: driven {r['distance_m']:.0f} m, along the track {summary.get('distance_m', 0):.0f} m, "
-        f"boundary failures {summary.get('boundary_failures')}, laps completed {summary.get('laps_completed')}"
-    )
-    assert summary.get("laps_completed", 0) >= 1 or summary.get("distance_m", 0.0) >= 120.0, summary
+    assert r["commands"] > 250 and r["safe_commands"] < 0.1 * r["commands"], r
+    assert r["frames_measured"] > 250
     assert r["capture_to_command_applied_ms"]["p50"] > 0
+
+    model = load_checkpoint(ckpt)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one small window at a time: a second intra-op thread only waits on a busy box
+    try:
+        compared, worst_steer, worst_pedal, speed = _compare(rec, ckpt, model)
+    finally:
+        torch.set_num_threads(threads)
+    print(f"{compared} commands compared: worst |steer diff| {worst_steer:.2e}, worst pedal diff {worst_pedal:.2e}")
+    assert compared > 250
+    assert speed > 25.0  # fast enough that pure pursuit's lookahead (γ·v over its 6 m floor) depends on speed
+
+
+def _compare(rec: Path, ckpt: Path, model) -> tuple[int, float, float, float]:
+    """Replay ``rec`` in-process; every frame must equal the in-process render and every command the
+    in-process law's (TrajectoryPilot, as evaluate-closedloop drives) on the simulator's own speed."""
+    import torch
+
+    from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot
+    from simulator.world import SimConfig
+
+    md = model.metadata
+    pilot = TrajectoryPilot(md, SimConfig().vehicle, ClosedLoopConfig(checkpoint=ckpt))
+    compared, worst_steer, worst_pedal, speed = 0, 0.0, 0.0, 0.0
+    for fid, recorded, rendered, st, window, first_cmd in _replay(rec, ckpt):
+        diff = np.abs(recorded.astype(int) - rendered.astype(int))
+        assert diff.max() == 0, (
+            f"frame {fid}: the server got other pixels than sim.render({md.image_width}, {md.image_height}) "
+            f"in-process (mean |diff| {diff.mean():.2f}, max {diff.max()})"
+        )
+        speed = st.speed
+        cmd = first_cmd.get(fid)
+        if window is None or cmd is None:
+            continue
+        with torch.no_grad():
+            out = model(model.normalise(torch.from_numpy(np.stack(window)[None])))[0].numpy()
+        mine = pilot.control(out, st.speed, st.yaw_rate, 1 / 60)
+        d_steer = abs(cmd.steer - mine[0])
+        # the traction cap works on the controller's yaw rate from telemetry headings, the in-process one
+        # on the simulator's own: a few thousandths of throttle at most
+        d_pedal = abs(cmd.throttle - mine[1]) + abs(cmd.brake - mine[2])
+        assert d_steer < 3e-4 and d_pedal < 0.02, f"frame {fid} at {st.speed:.2f} m/s: real {cmd}, in-process {mine}"
+        worst_steer, worst_pedal = max(worst_steer, d_steer), max(worst_pedal, d_pedal)
+        compared += 1
+    return compared, worst_steer, worst_pedal, speed
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_real_loop_drives_as_far_as_the_in_process_evaluation(tmp_path):
+    ckpt = _need_checkpoint()
+    from evaluation.closedloop import ClosedLoopConfig, evaluate_closedloop
+
+    seconds = 90.0
+    inproc = evaluate_closedloop(
+        ClosedLoopConfig(checkpoint=ckpt, max_seconds=seconds, progress=False, out=tmp_path / "eval")
+    )["summary"]
+    r = _demo(tmp_path, ckpt, seconds)
+    summary = (r["simulator_metrics"] or {}).get("summary", {})
+    print(
+        f"in-process: {inproc['distance_m']:.0f} m, {inproc['successful_laps']} laps; real processes: "
+        f"{summary.get('distance_m', 0):.0f} m along the track, {summary.get('laps_completed')} laps, "
+        f"boundary failures {summary.get('boundary_failures')}"
+    )
+    assert r["commands"] > 150 and r["safe_commands"] < 0.05 * r["commands"], r
+    # measured on the shipped checkpoint: in-process 1,035 m (crash); real loop 991-1,364 m over 5 runs
+    laps_ok = inproc["successful_laps"] >= 1 and summary.get("laps_completed", 0) >= 1
+    assert laps_ok or summary.get("distance_m", 0.0) >= 0.6 * inproc["distance_m"], (summary, inproc)

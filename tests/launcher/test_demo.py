@@ -4,6 +4,7 @@ no orphan processes, no shared memory left behind."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import time
 from pathlib import Path
 
 from inference_server.models.base import save_checkpoint
+from protocol.shm import ScreenBuffer
 from tests.inference_server.serving_helpers import small_model, wait_for
 
 
@@ -38,7 +40,8 @@ def _alive(pid: int) -> bool:
 
 def test_ctrl_c_stops_every_role_and_leaves_no_shared_memory(tmp_path):
     ckpt = tmp_path / "m.pt"
-    save_checkpoint(ckpt, small_model("bezier_no3d"))
+    # not the usual 200x66: the simulator's screen and the agent's frames must follow the checkpoint
+    save_checkpoint(ckpt, small_model("bezier_no3d", image_width=240, image_height=80))
     shm_before = {p.name for p in Path("/dev/shm").iterdir()}
     proc = subprocess.Popen(
         [
@@ -77,6 +80,14 @@ def test_ctrl_c_stops_every_role_and_leaves_no_shared_memory(tmp_path):
         assert len(kids) == 4, (kids, "".join(lines))
         new_shm = {p.name for p in Path("/dev/shm").iterdir()} - shm_before
         assert len({n for n in new_shm if n.startswith("deepracing-")}) == 2  # the simulator's screen and joystick
+        # the simulator draws at the model's input size, as training collection renders (a bigger screen
+        # shrunk by the agent is another camera geometry: the shipped model then left the track at 190 m)
+        (screen,) = (n for n in new_shm if n.startswith("deepracing-screen-"))
+        buf = ScreenBuffer(screen.removeprefix("deepracing-screen-"))
+        try:
+            assert (buf.width, buf.height) == (240, 80)
+        finally:
+            buf.close()
         time.sleep(2.0)  # let it drive a little
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
@@ -86,6 +97,8 @@ def test_ctrl_c_stops_every_role_and_leaves_no_shared_memory(tmp_path):
     text = "".join(lines) + out
     assert proc.returncode == 130, text
     assert "report" in text and "commands" in text
+    n, safe = (int(v) for v in re.search(r"commands (\d+) \((\d+) safe\)", text).groups())
+    assert n > safe, text  # the server took the agent's 240x80 frames and predicted
     assert wait_for(lambda: not any(_alive(k) for k in kids), 5), [k for k in kids if _alive(k)]
     left = {p.name for p in Path("/dev/shm").iterdir()} & new_shm  # ours and Zenoh's shared-memory segments
     assert not left, left
