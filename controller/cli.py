@@ -34,6 +34,9 @@ def register(subparsers) -> None:
         "--rear-axle-offset", type=float, dest="rear_axle_offset_m", help="rear axle behind the car's origin (1.7 m)"
     )
     p.add_argument("--no-traction-cap", dest="traction_cap", action="store_false", default=None)
+    p.add_argument(
+        "--no-brake-cap", dest="brake_cap", action="store_false", default=None, help="full brake even if it locks"
+    )
     p.add_argument("--max-steer", type=float, dest="max_steer_rad", help="wheel angle (rad) of steer ±1 (0.35)")
     p.add_argument("--samples", type=int, help="uniform samples of the predicted curve (default 60)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], help="bangbang (the paper's, default) or pi")
@@ -79,6 +82,7 @@ _FLAGS = (
     "max_steer_rad",
     "rear_axle_offset_m",
     "traction_cap",
+    "brake_cap",
     "samples",
     "speed_law",
     "speed_scale",

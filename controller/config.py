@@ -43,6 +43,10 @@ class ControllerSettings(LayeredSettings):
     traction_cap: bool = Field(default=True, description="cap throttle by the grip cornering leaves")
     lateral_grip_mps2: float = Field(default=14.2, gt=0, description="lateral acceleration limit at rest")
     lateral_grip_per_v2: float = Field(default=0.0049, ge=0, description="limit growth with downforce, per (m/s)²")
+    brake_cap: bool = Field(default=True, description="cap the brake at the grip left after cornering (no lock-up)")
+    full_brake_decel_mps2: float = Field(
+        default=42.0, gt=0, description="deceleration a full brake pedal asks of the car (brake system limit)"
+    )
     max_reference_speed_mps: float = Field(default=120.0, gt=0, description="clamp on the curve's reference speed")
     max_throttle: float = Field(default=1.0, ge=0, le=1)
     max_brake: float = Field(default=1.0, ge=0, le=1)

@@ -7,8 +7,8 @@ Steps (the paper's §Pure Pursuit and §Implementation details):
    the car's reference point, ``rear_axle_offset_m`` ahead of it), keep only the part of the curve
    from the car's current position on, pick the sample whose distance is closest to γ·v (clamped);
 4. steering: pure pursuit arc through that point (protocol.pure_pursuit), normalised by full lock;
-5. reference speed: the curve's speed at the lookahead sample; the speed law turns it into pedals,
-   and the throttle is capped by the grip cornering leaves (friction circle).
+5. reference speed: the curve's speed at the lookahead sample; the speed law turns it into pedals;
+   throttle and brake are capped by the grip cornering leaves (friction circle: no wheelspin, no lock-up).
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ class PursuitParams:
     traction_cap: bool = True
     lateral_grip_mps2: float = 14.2
     lateral_grip_per_v2: float = 0.0049
+    brake_cap: bool = True
+    full_brake_decel_mps2: float = 42.0
 
     @classmethod
     def from_settings(cls, s) -> PursuitParams:  # s: controller.config.ControllerSettings
@@ -52,6 +54,8 @@ class PursuitParams:
             traction_cap=s.traction_cap,
             lateral_grip_mps2=s.lateral_grip_mps2,
             lateral_grip_per_v2=s.lateral_grip_per_v2,
+            brake_cap=s.brake_cap,
+            full_brake_decel_mps2=s.full_brake_decel_mps2,
         )
 
 
@@ -140,6 +144,22 @@ def traction_limit(throttle: float, speed: float, yaw_rate: float, p: PursuitPar
     return min(throttle, (1.0 - share * share) ** 0.5)
 
 
+def brake_limit(brake: float, speed: float, yaw_rate: float, p: PursuitParams) -> float:
+    """Cap the brake at what the tyres can transmit after cornering (no locked wheels):
+    deceleration ``a_max · √(1 − (a_lat / a_max)²)`` out of the ``full_brake_decel_mps2`` a full pedal asks.
+
+    The paper's bang-bang law brakes fully; below the speed where downforce carries a full-pedal stop
+    the wheels lock, a locked front axle cannot steer and a locked rear spins the car. In the
+    simulator the model-driven car spun out of the first hairpin at 20–30 m/s under full brake
+    every time; with the cap it brakes as hard as the grip allows and keeps steering.
+    """
+    if not p.brake_cap:
+        return brake
+    a_max = p.lateral_grip_mps2 + p.lateral_grip_per_v2 * speed * speed
+    share = min(1.0, abs(speed * yaw_rate) / a_max) if a_max > 0 else 0.0
+    return min(brake, a_max * (1.0 - share * share) ** 0.5 / p.full_brake_decel_mps2)
+
+
 def control(
     control_points: np.ndarray,
     horizon_s: float,
@@ -151,8 +171,9 @@ def control(
     dt: float = 0.0,
 ) -> Control:
     """Steering from :func:`track`, pedals from the speed law on the reference speed at the lookahead
-    (throttle capped by :func:`traction_limit`)."""
+    (throttle capped by :func:`traction_limit`, brake by :func:`brake_limit`)."""
     tr = track(control_points, horizon_s, speed, params, yaw_rate, latency_s)
     throttle, brake = speed_law(speed, tr.reference_speed, dt)
     throttle = traction_limit(throttle, speed, yaw_rate, params)
+    brake = brake_limit(brake, speed, yaw_rate, params)
     return Control(steer=tr.steer, throttle=float(throttle), brake=float(brake), tracking=tr)

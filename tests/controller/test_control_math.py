@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -91,6 +92,22 @@ def test_traction_cap_leaves_throttle_only_inside_the_friction_circle():
     assert traction_limit(1.0, 40.0, 5.0, PursuitParams(traction_cap=False)) == 1.0
 
 
+def test_brake_cap_never_asks_more_than_the_tyres_transmit():
+    from controller.pure_pursuit_control import brake_limit
+
+    p = PursuitParams()
+    for v in (10.0, 20.0, 40.0, 80.0):
+        a_max = p.lateral_grip_mps2 + p.lateral_grip_per_v2 * v * v
+        straight = brake_limit(1.0, v, 0.0, p)
+        assert straight == pytest.approx(min(1.0, a_max / p.full_brake_decel_mps2))
+        cornering = brake_limit(1.0, v, 0.6 * a_max / v, p)
+        assert cornering == pytest.approx(min(1.0, 0.8 * a_max / p.full_brake_decel_mps2))  # √(1 − 0.6²)
+    assert brake_limit(1.0, 20.0, 0.0, p) < brake_limit(1.0, 60.0, 0.0, p) < 1.0  # downforce lets it brake harder
+    assert brake_limit(0.1, 20.0, 0.0, p) == 0.1  # a light brake is left alone
+    assert brake_limit(1.0, 20.0, 9.0, p) == 0.0  # all grip used sideways
+    assert brake_limit(1.0, 20.0, 0.0, PursuitParams(brake_cap=False)) == 1.0
+
+
 @settings(deadline=None)
 @given(st.floats(0.0, 300.0))
 def test_lookahead_is_gamma_times_speed_clamped(speed):
@@ -112,8 +129,9 @@ def test_lookahead_point_is_the_sample_nearest_the_lookahead_distance(length, ho
 def test_bang_bang_brakes_when_faster_than_reference(length, horizon, speed, margin):
     ref = length / horizon
     law = BangBang(max_throttle=1.0, max_brake=0.8)
-    slow = control(straight(length), horizon, max(0.0, ref * (1 - margin)), P, law)
-    fast = control(straight(length), horizon, ref * (1 + margin), P, law)
+    p = replace(P, brake_cap=False)  # the law's own output, before the lock-up cap
+    slow = control(straight(length), horizon, max(0.0, ref * (1 - margin)), p, law)
+    fast = control(straight(length), horizon, ref * (1 + margin), p, law)
     assert (slow.throttle, slow.brake) == (1.0, 0.0)
     assert (fast.throttle, fast.brake) == (0.0, 0.8)
 
