@@ -211,6 +211,13 @@ class LiveStats:
     off_track_s: float = 0.0  # simulated seconds it has been off the track without coming back
     _last_s: float | None = None
     max_speed: float = 0.0
+    # evaluate-closedloop's crash rule (more than crash_m outside for crash_s), so the two distances compare:
+    # the demo itself drives on until --off-track-limit, gaining "progress" off the track
+    crash_m: float = 8.0
+    crash_s: float = 0.5
+    crash_progress_m: float | None = None  # progress along the track when the car first crashed
+    crash_time_s: float | None = None
+    _far_since: float | None = None
     _last_pos: tuple | None = None
     _metrics: object | None = None
     probe: object | None = None
@@ -241,6 +248,12 @@ class LiveStats:
                     ds = ds - length if ds > length / 2 else ds + length if ds < -length / 2 else ds
                     self.progress_m += ds
                 self._last_s = s_now
+                if out > self.crash_m:
+                    self._far_since = t.session_time if self._far_since is None else self._far_since
+                    if self.crash_time_s is None and t.session_time - self._far_since > self.crash_s:
+                        self.crash_time_s, self.crash_progress_m = t.session_time, self.progress_m
+                else:
+                    self._far_since = None
 
     def on_command(self, c) -> None:
         now = time.monotonic()
@@ -697,6 +710,14 @@ def _report(outcome, stats: LiveStats, by_name, metrics_json: Path, args, wall_s
         f"outcome: {outcome} after {wall_s:.1f} s wall time",
         f"{stats.progress_m:.0f} m along the track ({stats.distance_m:.0f} m driven), top speed {stats.max_speed * 3.6:.0f} km/h, "
         f"boundary failures (live count) {stats.boundary_failures}",
+        *(
+            [
+                f"crashed (more than {stats.crash_m:g} m outside for {stats.crash_s:g} s, as evaluate-closedloop "
+                f"counts) {stats.crash_progress_m:.0f} m along the track, {stats.crash_time_s:.1f} s simulated"
+            ]
+            if stats.crash_progress_m is not None
+            else []
+        ),
         f"commands {stats.n_commands} ({stats.n_safe} safe); capture → command sent p50 {percentile(loop, 50):.1f} ms, "
         f"p99 {percentile(loop, 99):.1f} ms over {len(loop)} frames (paper: 61 ms; ratio "
         f"{percentile(loop, 50) / PAPER_LOOP_MS:.2f})",
@@ -729,6 +750,8 @@ def _report(outcome, stats: LiveStats, by_name, metrics_json: Path, args, wall_s
             "checkpoint": str(args.checkpoint),
             "distance_m": stats.distance_m,
             "progress_m": stats.progress_m,
+            "crash_progress_m": stats.crash_progress_m,  # None: no crash by evaluate-closedloop's rule
+            "crash_time_s": stats.crash_time_s,
             "max_speed_mps": stats.max_speed,
             "boundary_failures_live": stats.boundary_failures,
             "commands": stats.n_commands,

@@ -8,12 +8,15 @@ rendering at model size every 1/60 s → model → controller.pure_pursuit_contr
 * the fast test records the real loop (agent ``--record``) and replays the recorded commands in an
   in-process simulator: every frame the server got must be bit-identical to ``sim.render`` at the
   model's size, and every command must be what the in-process law computes from that window and the
-  simulator's own speed. (It failed on both causes of the old 170–195 m vs ≈ 1 km gap: the demo's
-  simulator drew a 1280×720 screen that the agent squashed to 200×66 — mean pixel error 18 — and the
-  controller pursued with the car-telemetry packet's integer, one-frame-old km/h.)
-* the slow test drives until the car leaves the track and asks for a distance like the in-process
-  evaluation's over the same simulated time. The closed loop is chaotic (a 1e-9 difference in a
-  steering command moves an edge pixel a few frames later), so the bar is a share of it, not equality.
+  simulator's own speed. (It failed on each cause of the old 170–195 m vs ≈ 1 km gap: the demo's
+  simulator drew a 1280×720 screen that the agent squashed to 200×66 — mean pixel error 18 —, the
+  controller pursued with the car-telemetry packet's integer, one-frame-old km/h, and in ~2 % of the
+  frames a frame's prediction overtook that frame's telemetry, so the previous frame's was used.)
+* the slow test drives until the car crashes and compares where (evaluate-closedloop's crash rule,
+  which the demo reports as ``crash_progress_m``) with the in-process evaluation over the same
+  simulated time: measured 1,064 m vs 1,034–1,064 m. The bar is 75 % of it: the loops still differ in
+  the last bits (the server's inference path, the yaw rate of the traction cap, the braking wait for
+  the first window), which a future model may amplify.
 """
 
 from __future__ import annotations
@@ -183,12 +186,15 @@ def test_the_real_loop_drives_as_far_as_the_in_process_evaluation(tmp_path):
     )["summary"]
     r = _demo(tmp_path, ckpt, seconds)
     summary = (r["simulator_metrics"] or {}).get("summary", {})
+    # the demo drives on off the track until --off-track-limit; where it crashed by evaluate-closedloop's
+    # rule (> 8 m outside for 0.5 s) is the distance that compares
+    real_m = r["crash_progress_m"] if r["crash_progress_m"] is not None else r["progress_m"]
     print(
-        f"in-process: {inproc['distance_m']:.0f} m, {inproc['successful_laps']} laps; real processes: "
-        f"{summary.get('distance_m', 0):.0f} m along the track, {summary.get('laps_completed')} laps, "
-        f"boundary failures {summary.get('boundary_failures')}"
+        f"in-process: {inproc['distance_m']:.0f} m, {inproc['crashes']} crash, {inproc['successful_laps']} laps; "
+        f"real processes: {real_m:.0f} m along the track at the crash ({r['progress_m']:.0f} m by the end), "
+        f"{summary.get('laps_completed')} laps"
     )
     assert r["commands"] > 150 and r["safe_commands"] < 0.05 * r["commands"], r
-    # measured on the shipped checkpoint: in-process 1,035 m (crash); real loop 991-1,364 m over 5 runs
+    # measured on the shipped checkpoint: in-process 1,034-1,064 m; real loop 1,064 m (crash at 31.5 s)
     laps_ok = inproc["successful_laps"] >= 1 and summary.get("laps_completed", 0) >= 1
-    assert laps_ok or summary.get("distance_m", 0.0) >= 0.6 * inproc["distance_m"], (summary, inproc)
+    assert laps_ok or real_m >= 0.75 * inproc["distance_m"], (r, inproc)
