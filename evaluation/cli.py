@@ -32,6 +32,10 @@ def register(subparsers) -> None:
     p.add_argument("--speed-law", choices=["bangbang", "pi"], default="bangbang", help="the controller's speed law")
     p.add_argument("--out", type=Path, default=Path("runs/eval-closedloop"))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch threads (1: a batch-1 model gains little from more, and a "
+        "busy machine makes multi-threaded ops stall)"
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_closedloop)
 
@@ -56,7 +60,8 @@ def _closedloop(args) -> int:
     cfg = ClosedLoopConfig(
         checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, gamma_s=args.gamma, speed_scale=args.speed_scale, out=args.out, seed=args.seed,
-        min_lookahead_m=args.min_lookahead, speed_law=args.speed_law, progress=not args.no_progress,
+        min_lookahead_m=args.min_lookahead, speed_law=args.speed_law, threads=args.threads,
+        progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))

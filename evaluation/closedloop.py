@@ -40,6 +40,7 @@ class ClosedLoopConfig(BaseModel):
     crash_m: float = 8.0
     out: Path = Path("runs/eval-closedloop")
     seed: int = 0
+    threads: int = Field(default=1, ge=0, description="torch intra-op threads (0 = torch's default)")
     progress: bool = True
 
 
@@ -141,10 +142,14 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
 
 
 def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
+    import torch
+
     from inference_server.models.registry import configuration_name, load_checkpoint
 
     if not cfg.checkpoint.is_file():
         raise UsageError(f"checkpoint {cfg.checkpoint} does not exist")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     model = load_checkpoint(cfg.checkpoint)
     bar = None
     if cfg.progress:
