@@ -12,11 +12,10 @@ rendering at model size every 1/60 s → model → controller.pure_pursuit_contr
   simulator drew a 1280×720 screen that the agent squashed to 200×66 — mean pixel error 18 —, the
   controller pursued with the car-telemetry packet's integer, one-frame-old km/h, and in ~2 % of the
   frames a frame's prediction overtook that frame's telemetry, so the previous frame's was used.)
-* the slow test drives until the car crashes and compares where (evaluate-closedloop's crash rule,
-  which the demo reports as ``crash_progress_m``) with the in-process evaluation over the same
-  simulated time: measured 1,064 m vs 1,034–1,064 m. The bar is 75 % of it: the loops still differ in
-  the last bits (the server's inference path, the yaw rate of the traction cap, the braking wait for
-  the first window), which a future model may amplify.
+* the slow test drives a full lap both ways: the shipped checkpoint laps the built-in circuit
+  in-process and through the real processes, with lap times within 10 % and boundary failures
+  within 3 of each other (the loops still differ in the last bits: the server's inference path, the
+  yaw rate of the traction cap, the braking wait for the first window).
 """
 
 from __future__ import annotations
@@ -176,25 +175,26 @@ def _compare(rec: Path, ckpt: Path, model) -> tuple[int, float, float, float]:
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_the_real_loop_drives_as_far_as_the_in_process_evaluation(tmp_path):
+def test_the_real_loop_drives_a_lap_like_the_in_process_evaluation(tmp_path):
     ckpt = _need_checkpoint()
     from evaluation.closedloop import ClosedLoopConfig, evaluate_closedloop
 
-    seconds = 90.0
+    seconds = 150.0  # a lap is ≈ 90 s simulated
     inproc = evaluate_closedloop(
         ClosedLoopConfig(checkpoint=ckpt, max_seconds=seconds, progress=False, out=tmp_path / "eval")
     )["summary"]
     r = _demo(tmp_path, ckpt, seconds)
     summary = (r["simulator_metrics"] or {}).get("summary", {})
-    # the demo drives on off the track until --off-track-limit; where it crashed by evaluate-closedloop's
-    # rule (> 8 m outside for 0.5 s) is the distance that compares
-    real_m = r["crash_progress_m"] if r["crash_progress_m"] is not None else r["progress_m"]
     print(
-        f"in-process: {inproc['distance_m']:.0f} m, {inproc['crashes']} crash, {inproc['successful_laps']} laps; "
-        f"real processes: {real_m:.0f} m along the track at the crash ({r['progress_m']:.0f} m by the end), "
-        f"{summary.get('laps_completed')} laps"
+        f"in-process: {inproc['distance_m']:.0f} m, {inproc['successful_laps']} laps, "
+        f"{inproc['boundary_failures']} boundary failures, lap {inproc['mean_lap_time_s']} s; real processes: "
+        f"{r['progress_m']:.0f} m, {summary.get('laps_completed')} laps, {summary.get('boundary_failures')} "
+        f"boundary failures, lap {summary.get('mean_lap_time_s')} s"
     )
-    assert r["commands"] > 150 and r["safe_commands"] < 0.05 * r["commands"], r
-    # measured on the shipped checkpoint: in-process 1,034-1,064 m; real loop 1,064 m (crash at 31.5 s)
-    laps_ok = inproc["successful_laps"] >= 1 and summary.get("laps_completed", 0) >= 1
-    assert laps_ok or real_m >= 0.75 * inproc["distance_m"], (r, inproc)
+    assert r["commands"] > 3000 and r["safe_commands"] < 0.01 * r["commands"], r
+    # measured with the shipped checkpoint: in-process 1 lap, 91.3 s, 3 boundary failures;
+    # real processes 1 lap, 91.9 s, 3 boundary failures
+    assert inproc["successful_laps"] == 1 and inproc["crashes"] == 0, inproc
+    assert summary.get("laps_completed") == 1 and r["crash_progress_m"] is None, r
+    assert abs(summary["mean_lap_time_s"] - inproc["mean_lap_time_s"]) < 0.1 * inproc["mean_lap_time_s"]
+    assert summary["boundary_failures"] <= inproc["boundary_failures"] + 3
