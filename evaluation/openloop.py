@@ -100,8 +100,9 @@ def evaluate_model(checkpoint: Path, ds, split: str, limit: int, batch_size: int
 
 
 def markdown_table(rows: list[dict]) -> str:
-    lines = ["| model | samples | RMSE steering | RMSE throttle | ADE (m) | FDE (m) | velocity err (m/s) | paper RMSE st/th |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]  # fmt: skip
+    lines = ["| model | checkpoint | samples | RMSE steering | RMSE throttle | ADE (m) | FDE (m) | velocity err (m/s) "
+             "| paper RMSE st/th |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]  # fmt: skip
 
     def f(v):
         return "—" if v is None else f"{v:.3f}"
@@ -109,7 +110,7 @@ def markdown_table(rows: list[dict]) -> str:
     for r in rows:
         paper = PAPER_TABLE.get(r["model"])
         lines.append(
-            f"| {r['model']} | {r['samples']} | {f(r.get('steer_rmse'))} | {f(r.get('throttle_rmse'))} | "
+            f"| {r['model']} | {r['checkpoint']} | {r['samples']} | {f(r.get('steer_rmse'))} | {f(r.get('throttle_rmse'))} | "
             f"{f(r.get('ade_m'))} | {f(r.get('fde_m'))} | {f(r.get('vel_mps'))} | "
             f"{'{:.3f} / {:.3f}'.format(*paper) if paper else '—'} |"
         )
