@@ -192,8 +192,8 @@ def test_the_real_loop_drives_a_lap_like_the_in_process_evaluation(tmp_path):
         f"boundary failures, lap {summary.get('mean_lap_time_s')} s"
     )
     assert r["commands"] > 3000 and r["safe_commands"] < 0.01 * r["commands"], r
-    # measured with the shipped checkpoint: in-process 1 lap, 91.3 s, 3 boundary failures;
-    # real processes 1 lap, 91.9 s, 3 boundary failures
+    # measured with the shipped checkpoint: in-process 1 lap, 86.0 s, 1 boundary failure;
+    # real processes 1 lap, 85.9 s, 1 boundary failure
     assert inproc["successful_laps"] == 1 and inproc["crashes"] == 0, inproc
     assert summary.get("laps_completed") == 1 and r["crash_progress_m"] is None, r
     assert abs(summary["mean_lap_time_s"] - inproc["mean_lap_time_s"]) < 0.1 * inproc["mean_lap_time_s"]
