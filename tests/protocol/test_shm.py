@@ -16,18 +16,21 @@ def test_screen_reader_sees_consistent_frames_while_writer_runs():
         assert reader.read() is None
         stop = threading.Event()
 
+        deadline = time.monotonic() + 20
+
         def write() -> None:
-            for i in range(1, 2000):
-                if stop.is_set():
-                    break
+            # until the reader has its frames (not a fixed count: on a busy box 2,000 writes could all
+            # land before the reader thread first runs, and it would see none)
+            i = 0
+            while not stop.is_set() and time.monotonic() < deadline:
+                i += 1
                 writer.write(np.full((32, 64, 3), i % 251, np.uint8), sim_time=i / 60)
 
         t = threading.Thread(target=write)
         t.start()
         seen = 0
-        deadline = time.monotonic() + 20
         try:
-            while seen < 200 and t.is_alive() and time.monotonic() < deadline:
+            while seen < 200 and time.monotonic() < deadline:
                 f = reader.read()
                 if f is not None:
                     # every pixel of a frame comes from the same write
