@@ -98,7 +98,7 @@ class LabelledDataset:
 
     root: Path
     manifest: dict
-    frames: np.ndarray
+    frames: np.ndarray | ConcatFrames  # memory-mapped (N, H, W, 3) uint8, or several read as one
     arrays: dict[str, np.ndarray]
 
     @classmethod
@@ -163,7 +163,7 @@ class LabelledDataset:
             "split": {"by": "recording", "val_recordings": val},
         }
         frames = ConcatFrames([p.frames for p in parts])
-        return cls(Path(roots[0]), manifest, frames, arrays)  # type: ignore[arg-type]
+        return cls(Path(roots[0]), manifest, frames, arrays)
 
     def __len__(self) -> int:
         return len(self.frames)
