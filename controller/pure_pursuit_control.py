@@ -130,6 +130,14 @@ class Control:
     tracking: Tracking
 
 
+def grip_left(speed: float, yaw_rate: float, p: PursuitParams) -> tuple[float, float]:
+    """(a_max, share of it cornering leaves): the friction circle ``√(1 − (v·ω / a_max)²)`` with
+    ``a_max = lateral_grip_mps2 + lateral_grip_per_v2 · v²`` (grip grows with downforce)."""
+    a_max = p.lateral_grip_mps2 + p.lateral_grip_per_v2 * speed * speed
+    share = min(1.0, abs(speed * yaw_rate) / a_max) if a_max > 0 else 0.0
+    return a_max, (1.0 - share * share) ** 0.5
+
+
 def traction_limit(throttle: float, speed: float, yaw_rate: float, p: PursuitParams) -> float:
     """Cap throttle to what the friction circle leaves after cornering: ``√(1 − (a_lat / a_max)²)``.
 
@@ -139,9 +147,7 @@ def traction_limit(throttle: float, speed: float, yaw_rate: float, p: PursuitPar
     """
     if not p.traction_cap:
         return throttle
-    a_max = p.lateral_grip_mps2 + p.lateral_grip_per_v2 * speed * speed
-    share = min(1.0, abs(speed * yaw_rate) / a_max) if a_max > 0 else 0.0
-    return min(throttle, (1.0 - share * share) ** 0.5)
+    return min(throttle, grip_left(speed, yaw_rate, p)[1])
 
 
 def brake_limit(brake: float, speed: float, yaw_rate: float, p: PursuitParams) -> float:
@@ -155,9 +161,8 @@ def brake_limit(brake: float, speed: float, yaw_rate: float, p: PursuitParams) -
     """
     if not p.brake_cap:
         return brake
-    a_max = p.lateral_grip_mps2 + p.lateral_grip_per_v2 * speed * speed
-    share = min(1.0, abs(speed * yaw_rate) / a_max) if a_max > 0 else 0.0
-    return min(brake, a_max * (1.0 - share * share) ** 0.5 / p.full_brake_decel_mps2)
+    a_max, left = grip_left(speed, yaw_rate, p)
+    return min(brake, a_max * left / p.full_brake_decel_mps2)
 
 
 def control(

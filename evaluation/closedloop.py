@@ -84,6 +84,15 @@ class TrajectoryPilot:
         return c.steer, c.throttle, c.brake
 
 
+def context_batch(window: list[np.ndarray], context_length: int):
+    """The newest C frames as a (1, C, H, W, 3) uint8 tensor; before C frames exist the oldest one
+    is repeated (a standing start looks the same for a few frames)."""
+    import torch
+
+    pad = [window[0]] * (context_length - len(window))
+    return torch.from_numpy(np.stack(pad + window[-context_length:])[None])
+
+
 def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     import torch
 
@@ -112,8 +121,7 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
             img = sim.render(md.image_width, md.image_height)
             window.append(img)
             del window[:-c]
-            frames = window if len(window) == c else [window[0]] * (c - len(window)) + window
-            x = torch.from_numpy(np.stack(frames)[None])
+            x = context_batch(window, c)
             t0 = time.perf_counter()
             with torch.no_grad():
                 out = model(model.normalise(x))[0].numpy()

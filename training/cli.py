@@ -21,21 +21,26 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _session_arguments(p, sessions: int, speed_min: float) -> None:
+    """What `collect` and `dagger` sessions vary alike (training.collect.draw_session_look)."""
+    p.add_argument("--track", default="builtin")
+    p.add_argument("--sessions", type=int, default=sessions, help="number of sessions (each a different variation)")
+    p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per session")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--speed-min", type=float, default=speed_min, help="smallest expert speed scale")
+    p.add_argument("--speed-max", type=float, default=1.0, help="largest expert speed scale")
+    p.add_argument("--colour-jitter", type=float, default=0.15, help="renderer colour variation (0..0.5)")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("collect", help="drive the simulator with the expert and record training sessions")
     p.add_argument("--out", type=Path, default=Path("runs/recordings"), help="directory for the .mcap sessions")
-    p.add_argument("--track", default="builtin")
-    p.add_argument("--sessions", type=int, default=8, help="number of recordings (each a different variation)")
-    p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per session")
+    _session_arguments(p, sessions=8, speed_min=0.8)
     p.add_argument("--frame-rate", type=float, default=30.0, help="recorded frames per simulated second")
     p.add_argument("--size", type=_size, default=(200, 66), help="frame size WIDTHxHEIGHT (model size)")
     p.add_argument("--encoding", choices=("raw", "jpeg"), default="raw")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-offset", type=float, default=2.0, help="largest lateral offset of the followed line (m)")
-    p.add_argument("--speed-min", type=float, default=0.8, help="smallest expert speed scale")
-    p.add_argument("--speed-max", type=float, default=1.0, help="largest expert speed scale")
     p.add_argument("--perturb-every", type=float, default=6.0, help="mean seconds between recovery perturbations")
-    p.add_argument("--colour-jitter", type=float, default=0.15, help="renderer colour variation (0..0.5)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_collect)
 
@@ -93,16 +98,10 @@ def register(subparsers) -> None:
     )
     p.add_argument("checkpoint", type=Path, help="the policy that drives (a waypoint or Bézier model)")
     p.add_argument("--out", type=Path, required=True, help="dataset directory to write")
-    p.add_argument("--track", default="builtin")
-    p.add_argument("--sessions", type=int, default=4)
-    p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per session")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--speed-min", type=float, default=0.85, help="smallest expert speed scale")
-    p.add_argument("--speed-max", type=float, default=1.0, help="largest expert speed scale")
+    _session_arguments(p, sessions=4, speed_min=0.85)
     p.add_argument("--expert-share", type=float, default=0.0, help="share of 1-s blocks the expert drives (β)")
     p.add_argument("--takeover", type=float, default=0.5, help="m outside the limits at which the expert takes over")
     p.add_argument("--val-sessions", type=int, default=1, help="sessions held out for validation")
-    p.add_argument("--colour-jitter", type=float, default=0.15, help="renderer colour variation (0..0.5)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_dagger)
 

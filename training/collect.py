@@ -54,20 +54,22 @@ class CollectConfig(BaseModel):
     name_prefix: str = "expert"
 
 
+def draw_session_look(rng: np.random.Generator, speed_min: float, speed_max: float, colour_jitter: float) -> dict:
+    """Expert speed scale, start point, lighting and renderer seed of one session (shared with dagger)."""
+    return {
+        "speed_scale": float(rng.uniform(speed_min, speed_max)) if speed_max > speed_min else speed_min,
+        "start_fraction": float(rng.uniform(0, 1)),
+        "brightness": float(rng.uniform(0.8, 1.2)) if colour_jitter > 0 else 1.0,
+        "colour_jitter": colour_jitter,
+        "sim_seed": int(rng.integers(0, 2**31 - 1)),
+    }
+
+
 def session_variation(cfg: CollectConfig, index: int) -> dict:
     """The variation of session ``index`` (deterministic from the seed)."""
     rng = np.random.default_rng([cfg.seed, index])
     offset = 0.0 if index == 0 else float(rng.uniform(-cfg.max_offset_m, cfg.max_offset_m))
-    return {
-        "lateral_offset_m": offset,
-        "speed_scale": float(rng.uniform(cfg.speed_min, cfg.speed_max))
-        if cfg.speed_max > cfg.speed_min
-        else cfg.speed_min,
-        "start_fraction": float(rng.uniform(0, 1)),
-        "brightness": float(rng.uniform(0.8, 1.2)) if cfg.colour_jitter > 0 else 1.0,
-        "colour_jitter": cfg.colour_jitter,
-        "sim_seed": int(rng.integers(0, 2**31 - 1)),
-    }
+    return {"lateral_offset_m": offset, **draw_session_look(rng, cfg.speed_min, cfg.speed_max, cfg.colour_jitter)}
 
 
 def _telemetry_from_datagrams(tracker, f1, datagrams, recv_ns):

@@ -49,17 +49,11 @@ class DaggerConfig(BaseModel):
 
 
 def session_look(cfg: DaggerConfig, index: int) -> dict:
-    """Per-session variation, deterministic from the seed (as `deepracing collect` draws it)."""
+    """Per-session variation, deterministic from the seed (drawn as `deepracing collect` draws it)."""
+    from training.collect import draw_session_look
+
     rng = np.random.default_rng([cfg.seed, index, 11])
-    return {
-        "speed_scale": float(rng.uniform(cfg.speed_min, cfg.speed_max))
-        if cfg.speed_max > cfg.speed_min
-        else cfg.speed_min,
-        "start_fraction": float(rng.uniform(0, 1)),
-        "brightness": float(rng.uniform(0.8, 1.2)) if cfg.colour_jitter > 0 else 1.0,
-        "colour_jitter": cfg.colour_jitter,
-        "sim_seed": int(rng.integers(0, 2**31 - 1)),
-    }
+    return draw_session_look(rng, cfg.speed_min, cfg.speed_max, cfg.colour_jitter)
 
 
 def expert_label(sim, expert, horizon_s: float, num_points: int) -> dict[str, np.ndarray]:
@@ -95,7 +89,7 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     """One session of model driving with expert labels; returns its arrays and summary."""
     import torch
 
-    from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot
+    from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot, context_batch
     from simulator.expert import ExpertConfig, ExpertDriver
     from simulator.track import load_track
     from simulator.world import LookConfig, SimConfig, Simulator
@@ -142,9 +136,8 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
         if block_expert or st.time < expert_until:
             cmd = driver.control(st)
         else:
-            frames = window if len(window) == c else [window[0]] * (c - len(window)) + window
             with torch.no_grad():
-                pred = model(model.normalise(torch.from_numpy(np.stack(frames)[None])))[0].numpy()
+                pred = model(model.normalise(context_batch(window, c)))[0].numpy()
             cmd = pilot.control(pred, st.speed, st.yaw_rate, 1.0 / frame_rate)
             model_frames += 1
         st = sim.step(*cmd)
