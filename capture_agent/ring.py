@@ -3,25 +3,36 @@
 Two ways in:
 
 * zero-copy — ``reserve()`` hands out the next slot (never visible to readers), the source's
-  resize writes the frame straight into it, ``commit(...)`` publishes it (≈ 1–2 µs: metadata
-  under a lock). This is what the agent does; copying a 40 KB frame into a cache-cold slot right
-  after a 2.7 MB resize costs ≈ 12–30 µs on a busy machine, the commit does not.
+  resize writes the frame straight into it, ``commit(...)`` publishes it. This is what the agent
+  does; copying a 40 KB frame into a cache-cold slot right after a 2.7 MB resize costs ≈ 12–30 µs
+  on a busy machine, the commit does not.
 * ``insert(image, ...)`` copies one frame in (≈ 2–5 µs with a warm cache; the paper's buffer
   took 707 µs).
 
+The commit is one tuple stored in a list and one counter bump, nothing else: no lock, no numpy.
+It runs right after the resize has streamed ≈ 4 MB through the caches, so every object it touches
+is a cache miss. Measured inside the agent, the earlier commit (a structured numpy record plus a
+lock) took p50 11 µs / p99 18–21 µs with CPU time equal to wall time and no context switch or GIL
+wait: the cost was the cold code path itself, which is why it is now as short as it can be.
+
+Readers use a sequence check instead of a lock (one producer): ``snapshot`` reads the frame
+count, copies the span, and keeps the copy only if the count did not move far enough meanwhile
+for the writer to reach a slot of the span — it fills the next slot only after bumping the count. There is one slot more than
+the capacity, so the slot being written is never part of a snapshot.
+
 ``snapshot(C)`` returns copies of the last C committed frames in capture order, contiguous (no
-frame of the span missing), or None until C frames have arrived. There is one slot more than the
-capacity, so the slot being written is never part of a snapshot. One producer, any readers.
+frame of the span missing), or None until C frames have arrived. One producer, any readers.
 """
 
 from __future__ import annotations
 
-import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
 _NAN = float("nan")
+SNAPSHOT_TIMEOUT_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,7 +44,9 @@ class Snapshot:
 
 
 class FrameRing:
-    """Thread-safe ring of the latest ``capacity`` frames of one fixed shape."""
+    """Thread-safe ring of the latest ``capacity`` frames of one fixed shape (one producer)."""
+
+    __slots__ = ("_images", "_meta", "_slots", "_total", "capacity", "retries", "shape")
 
     def __init__(self, capacity: int, shape: tuple[int, ...], dtype: np.dtype | type = np.uint8):
         if capacity < 1:
@@ -41,12 +54,10 @@ class FrameRing:
         self.capacity, self.shape = capacity, tuple(shape)
         self._slots = capacity + 1  # the extra one is the slot being written
         self._images = np.zeros((self._slots, *shape), dtype)
-        # one record per slot, written with one numpy assignment (the commit is on the hot path)
-        self._meta = np.zeros(self._slots, [("id", "<i8"), ("t", "<i8"), ("s", "<f8")])
-        self._meta["id"] = -1
-        self._meta["s"] = np.nan
-        self._lock = threading.Lock()
-        self._total = 0  # frames inserted so far
+        # (frame id, capture time ns, session time or NaN) per slot
+        self._meta: list[tuple[int, int, float]] = [(-1, 0, _NAN)] * self._slots
+        self._total = 0  # frames committed so far; the writer fills slot _total % _slots
+        self.retries = 0  # snapshots copied again because the writer committed meanwhile
 
     def reserve(self) -> np.ndarray:
         """The next slot's image, to be filled in place and then ``commit``-ted (single producer)."""
@@ -55,12 +66,12 @@ class FrameRing:
     def commit(self, frame_id: int, capture_time_ns: int, session_time: float | None = None) -> int:
         """Publish the reserved slot as the newest frame; returns its slot.
 
-        The slot's metadata is written before the lock: readers only look at committed slots.
+        The slot's metadata is stored before the count moves: readers only look at committed slots.
         """
-        slot = self._total % self._slots
+        total = self._total
+        slot = total % self._slots
         self._meta[slot] = (frame_id, capture_time_ns, _NAN if session_time is None else session_time)
-        with self._lock:
-            self._total += 1
+        self._total = total + 1
         return slot
 
     def insert(self, image: np.ndarray, frame_id: int, capture_time_ns: int, session_time: float | None = None) -> int:
@@ -83,18 +94,34 @@ class FrameRing:
         c = self.capacity if count is None else count
         if not 1 <= c <= self.capacity:
             raise ValueError(f"snapshot of {c} frames from a ring of {self.capacity}")
-        with self._lock:
-            if self._total < c:
+        deadline = time.monotonic() + SNAPSHOT_TIMEOUT_S
+        while True:
+            total = self._total
+            if total < c:
                 return None
-            end = self._total % self._slots
-            idx = (np.arange(end - c, end)) % self._slots
-            meta = self._meta[idx]
-            return Snapshot(self._images[idx], meta["id"], meta["t"], meta["s"])
+            order = [(total - c + i) % self._slots for i in range(c)]
+            images = self._images[order]  # a copy
+            meta = [self._meta[i] for i in order]
+            # the writer fills slot (total + j) % slots while the count is total + j: none of the
+            # span's slots as long as j ≤ capacity - c
+            if self._total - total <= self.capacity - c:
+                ids, times, session = zip(*meta, strict=True)
+                return Snapshot(
+                    images, np.array(ids, np.int64), np.array(times, np.int64), np.array(session, np.float64)
+                )
+            self.retries += 1
+            if time.monotonic() >= deadline:
+                raise TimeoutError("the ring kept changing while a snapshot was being copied")
 
     def latest(self) -> tuple[np.ndarray, int, int] | None:
         """(copy of the newest image, frame id, capture time) or None when empty."""
-        with self._lock:
-            if self._total == 0:
+        while True:
+            total = self._total
+            if total == 0:
                 return None
-            slot = (self._total - 1) % self._slots
-            return self._images[slot].copy(), int(self._meta["id"][slot]), int(self._meta["t"][slot])
+            slot = (total - 1) % self._slots
+            image = self._images[slot].copy()
+            frame_id, t, _ = self._meta[slot]
+            if self._total - total < self._slots - 1:  # that slot was not reserved again meanwhile
+                return image, frame_id, t
+            self.retries += 1

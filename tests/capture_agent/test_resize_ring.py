@@ -118,3 +118,41 @@ def test_ring_snapshots_stay_contiguous_under_a_concurrent_writer() -> None:
     finally:
         stop.set()
         t.join()
+
+
+def test_ring_snapshots_stay_whole_under_a_zero_copy_writer() -> None:
+    """The agent's way in: the writer resizes straight into the reserved slot (cv2 releases the GIL,
+    so pixels land while a reader copies) and commits; no snapshot may hold a half-written frame."""
+    ring = FrameRing(6, (66, 200, 3))
+    stop = threading.Event()
+    n = {"i": 0}
+    bigs = [np.full((132, 400, 3), v, np.uint8) for v in range(256)]
+
+    def writer() -> None:
+        while not stop.is_set() and n["i"] < 200_000:
+            i = n["i"]
+            cv2.resize(bigs[i % 256], (200, 66), dst=ring.reserve(), interpolation=cv2.INTER_AREA)
+            ring.commit(i, 1000 + i, i / 60)
+            n["i"] += 1
+
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        while ring.total < 6 and t.is_alive():
+            pass
+        checked = 0
+        for k in range(3000):
+            s = ring.snapshot(6 if k % 2 else 3)
+            assert s is not None
+            assert np.all(np.diff(s.frame_ids) == 1)
+            assert np.array_equal(s.capture_time_ns, s.frame_ids + 1000)
+            assert np.allclose(s.session_time, s.frame_ids / 60)
+            for j, fid in enumerate(s.frame_ids):
+                assert s.images[j].min() == s.images[j].max() == fid % 256, (j, fid)
+            checked += 1
+            latest = ring.latest()
+            assert latest is not None and latest[0].min() == latest[0].max() == latest[1] % 256
+        assert checked == 3000 and n["i"] > 6
+    finally:
+        stop.set()
+        t.join()
