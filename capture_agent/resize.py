@@ -7,7 +7,8 @@ fast paths. So the plan per axis is:
 
 1. halve (exact 2-tap box) while the linear step that follows stays mild,
 2. a mild bilinear step (factor < 1.25) onto an integer multiple ``k`` of the target,
-3. an integer-factor INTER_AREA (a k-box mean) onto the target.
+3. an integer-factor k-box mean onto the target (a box blur sampled at each block's anchor:
+   bit-identical to INTER_AREA by an integer factor, whose generic path costs twice as much).
 
 For 1280×720 → 200×66 that is 640×360 → 600×330 → 200×66: ≈ 0.5–0.9 ms instead of ≈ 3–4 ms,
 mean absolute difference from the exact INTER_AREA result ≈ 0.5 grey level (max ≈ 10) — see
@@ -131,7 +132,16 @@ class AreaResizer:
             nx, ny = max(0, nx - 1), max(0, ny - 1)
         if img.shape[1] != self._ix or img.shape[0] != self._iy:
             img = cv2.resize(img, (self._ix, self._iy), interpolation=cv2.INTER_LINEAR)
-        return cv2.resize(img, (dw, dh), dst=out, interpolation=cv2.INTER_AREA)
+        # the k-box mean: a box blur sampled at every box's anchor gives exactly the mean of each
+        # kx×ky block (bit-identical to INTER_AREA by an integer factor) in about half the time —
+        # OpenCV's integer-factor area path has SIMD only for ÷2, its running-sum blur has it always
+        kx, ky = self._kx, self._ky
+        box = cv2.blur(img, (kx, ky)) if kx > 1 or ky > 1 else img
+        res = box[ky // 2 :: ky, kx // 2 :: kx]
+        if out is None:
+            return np.ascontiguousarray(res)
+        np.copyto(out, res)
+        return out
 
 
 class FrameProcessor:
