@@ -156,3 +156,22 @@ def test_ring_snapshots_stay_whole_under_a_zero_copy_writer() -> None:
     finally:
         stop.set()
         t.join()
+
+
+def test_box_stage_equals_opencv_integer_area() -> None:
+    """The last stage (a box blur sampled at each block's anchor) is INTER_AREA by an integer factor:
+    the 1280×720 plan gives what halve → bilinear → cv2 INTER_AREA ÷3×5 gives."""
+    img = _scene()
+    half = cv2.resize(img, (640, 360), interpolation=cv2.INTER_LINEAR, fx=0.5, fy=0.5)
+    mid = cv2.resize(half, (600, 330), interpolation=cv2.INTER_LINEAR)
+    ref = cv2.resize(mid, (200, 66), interpolation=cv2.INTER_AREA)
+    r = AreaResizer((1280, 720), (200, 66))
+    assert np.abs(r(img).astype(int) - ref.astype(int)).max() <= 1
+    out = np.zeros((66, 200, 3), np.uint8)
+    assert r(img, out) is out and np.array_equal(out, r(img))
+    for k in ((1, 1), (2, 3), (3, 2)):  # even and odd boxes, and none
+        src = cv2.resize(img, (50 * k[0], 30 * k[1]), interpolation=cv2.INTER_LINEAR)
+        box = AreaResizer((50 * k[0], 30 * k[1]), (50, 30))
+        assert (box._nx, box._ny, box._kx, box._ky) == (0, 0, *k), box.describe()
+        want = cv2.resize(src, (50, 30), interpolation=cv2.INTER_AREA)
+        assert np.abs(box(src).astype(int) - want.astype(int)).max() <= 1, k
