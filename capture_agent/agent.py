@@ -18,8 +18,10 @@ import numpy as np
 
 from capture_agent.config import AgentSettings
 from capture_agent.ring import FrameRing
+from capture_agent.sched import helper_threads
 from capture_agent.stats import LatencyStats
 from protocol.clock import ClockSync
+from protocol.frame_codec import FramePacker
 from protocol.messages import Command, FrameMeta
 
 
@@ -67,6 +69,9 @@ class Agent:
         self.feeder = None
         self.source = None
         self.applier = None
+        self._packer_obj: FramePacker | None = None
+        self._packer_size: tuple[int, ...] = ()
+        self.helper_threads = "normal"  # what start() could do: "batch" where the helpers are SCHED_BATCH
         self._started = False
 
     # ---- lifecycle ----
@@ -74,47 +79,61 @@ class Agent:
         """Open everything; on failure close what was opened and re-raise."""
         s = self.settings
         try:
-            if s.record is not None:
-                from protocol.recording import RecordingWriter
+            # every thread started here (recording writer, Zenoh, telemetry, UDP, deadman) is a
+            # helper: SCHED_BATCH, so that waking up it never preempts the capture loop (sched.py)
+            with helper_threads(s.helper_threads) as self.helper_threads:
+                if s.record is not None:
+                    from protocol.recording import RecordingWriter
 
-                self.recorder = RecordingWriter(
-                    s.record,
-                    car_id=s.car,
-                    metadata={"frame_source": str(s.frame_source), "frame_size": s.frame_size, "encoding": s.encoding},
-                    max_queue=s.record_queue,
-                    chunk_size=s.record_chunk_kb * 1024,
-                    compression=s.record_compression,
-                )
-            from capture_agent.publish import AgentPublisher
+                    self.recorder = RecordingWriter(
+                        s.record,
+                        car_id=s.car,
+                        metadata={
+                            "frame_source": str(s.frame_source),
+                            "frame_size": s.frame_size,
+                            "encoding": s.encoding,
+                        },
+                        max_queue=s.record_queue,
+                        chunk_size=s.record_chunk_kb * 1024,
+                        compression=s.record_compression,
+                    )
+                from capture_agent.publish import AgentPublisher
 
-            self.publisher = AgentPublisher(s.zenoh, s.car)
-            from capture_agent.telemetry.pipeline import TelemetryPipeline
+                self.publisher = AgentPublisher(s.zenoh, s.car)
+                from capture_agent.telemetry.pipeline import TelemetryPipeline
 
-            self.pipeline = TelemetryPipeline(
-                s.car, self.clock, self.publisher, self.recorder, s.publish_raw, all_cars=s.all_cars
-            ).start()
-            if s.udp_port is not None:
-                from capture_agent.telemetry.udp import UdpListener
+                self.pipeline = TelemetryPipeline(
+                    s.car, self.clock, self.publisher, self.recorder, s.publish_raw, all_cars=s.all_cars
+                ).start()
+                if s.udp_port is not None:
+                    from capture_agent.telemetry.udp import UdpListener
 
-                self.listener = UdpListener(self.pipeline.submit, s.udp_host, s.udp_port, s.udp_rcvbuf).start()
-            if s.replay_capture is not None:
-                from capture_agent.telemetry.replay import CaptureFeeder
+                    self.listener = UdpListener(self.pipeline.submit, s.udp_host, s.udp_port, s.udp_rcvbuf).start()
+                if s.replay_capture is not None:
+                    from capture_agent.telemetry.replay import CaptureFeeder
 
-                self.feeder = CaptureFeeder(s.replay_capture, self.pipeline.submit, s.replay_speed, loop=s.loop).start()
-            if s.joystick != "none":
-                from capture_agent.joystick import open_backend
-                from capture_agent.joystick.deadman import CommandApplier
+                    self.feeder = CaptureFeeder(
+                        s.replay_capture, self.pipeline.submit, s.replay_speed, loop=s.loop
+                    ).start()
+                if s.joystick != "none":
+                    from capture_agent.joystick import open_backend
+                    from capture_agent.joystick.deadman import CommandApplier
 
-                self.applier = CommandApplier(open_backend(s.joystick), s.calibration, s.deadman)
-            self.publisher.on_command(self._on_command, on_error=self.log)
-            if s.frame_source and s.frame_source != "none":
-                from capture_agent.resize import FrameProcessor
-                from capture_agent.sources import open_source
+                    self.applier = CommandApplier(open_backend(s.joystick), s.calibration, s.deadman)
+                self.publisher.on_command(self._on_command, on_error=self.log)
+                if s.frame_source and s.frame_source != "none":
+                    import cv2
 
-                processor = FrameProcessor(s.size, s.roi_box, s.resize)
-                self.source = open_source(
-                    s.frame_source, processor, s.rate_hz, loop=s.loop, screen_backend=s.screen_backend
-                )
+                    from capture_agent.resize import FrameProcessor
+                    from capture_agent.sources import open_source
+
+                    if s.resize_threads:
+                        cv2.setNumThreads(s.resize_threads)
+
+                    processor = FrameProcessor(s.size, s.roi_box, s.resize)
+                    self.source = open_source(
+                        s.frame_source, processor, s.rate_hz, loop=s.loop, screen_backend=s.screen_backend
+                    )
         except BaseException:
             self.close()
             raise
@@ -154,22 +173,13 @@ class Agent:
         if f is None:
             return False
         s = self.settings
-        h, w = f.image.shape[:2]
-        meta = FrameMeta(
-            car_id=s.car,
-            frame_id=self.frames,
-            capture_time_ns=f.capture_time_ns,
-            session_time=self._session_time(f),
-            width=w,
-            height=h,
-            encoding=s.encoding,
-        )
-        in_place = f.image is slot
+        frame_id, t_cap = self.frames, f.capture_time_ns
+        session_time = self._session_time(f)
         t0 = time.perf_counter_ns()
-        if in_place:
-            self.ring.commit(meta.frame_id, meta.capture_time_ns, meta.session_time)
+        if f.image is slot:
+            self.ring.commit(frame_id, t_cap, session_time)
         else:  # a source that could not write into the slot
-            self.ring.insert(f.image, meta.frame_id, meta.capture_time_ns, meta.session_time)
+            self.ring.insert(f.image, frame_id, t_cap, session_time)
         self.insert_ns.add(time.perf_counter_ns() - t0)
         if s.encoding == "jpeg":
             import cv2
@@ -183,14 +193,33 @@ class Agent:
             payload: Any = jpg.tobytes()
         else:
             payload = f.image
-        self.publisher.frame(meta, payload)
-        self.capture_to_publish.add(time.monotonic_ns() - f.capture_time_ns)
+        # packed without a FrameMeta: validating one here cost p50 30 / p99 110 µs of capture → publish
+        self.publisher.frame_payload(self._packer(f.image).pack(frame_id, t_cap, session_time, payload))
+        self.capture_to_publish.add(time.monotonic_ns() - t_cap)
         if self.recorder is not None:
+            h, w = f.image.shape[:2]
+            meta = FrameMeta(
+                car_id=s.car,
+                frame_id=frame_id,
+                capture_time_ns=t_cap,
+                session_time=session_time,
+                width=w,
+                height=h,
+                encoding=s.encoding,
+            )
             self.recorder.write_frame(
                 meta, payload if isinstance(payload, bytes) else np.ascontiguousarray(payload).tobytes()
             )
         self.frames += 1
         return True
+
+    def _packer(self, image: np.ndarray) -> FramePacker:
+        """The frame packer for this image size (sources keep one size; rebuilt if it changes)."""
+        size = image.shape[:2]
+        if self._packer_obj is None or size != self._packer_size:
+            self._packer_obj = FramePacker(self.settings.car, size[1], size[0], encoding=self.settings.encoding)
+            self._packer_size = size
+        return self._packer_obj
 
     def _session_time(self, f) -> float | None:
         """The game session time of a frame: the source's own stamp where it has one (the simulator's

@@ -51,6 +51,11 @@ def _agent_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steer-right-scale", type=float, help="steering calibration for right turns")
     p.add_argument("--status-interval", dest="status_interval_s", type=float, metavar="S", help="status line period")
     p.add_argument("--priority", dest="process_priority", choices=["normal", "high"], help="process priority")
+    p.add_argument(
+        "--helper-threads",
+        choices=["batch", "normal"],
+        help="scheduling of the agent's helper threads (default batch: they never preempt the capture loop; Linux)",
+    )
     p.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     add_zenoh_arguments(p)
@@ -75,6 +80,7 @@ _PLAIN = (
     "joystick",
     "status_interval_s",
     "process_priority",
+    "helper_threads",
     "all_cars",
 )
 
@@ -129,7 +135,7 @@ def _run_agent(settings, seconds: float | None, max_frames: int | None) -> int:
             f"agent car {settings.car}: {src}; {udp}"
             + (f"; capture {settings.replay_capture}" if settings.replay_capture else "")
             + (f"; recording {settings.record}" if settings.record else "")
-            + f"; joystick {settings.joystick}; priority {agent.priority}"
+            + f"; joystick {settings.joystick}; priority {agent.priority}; helper threads {agent.helper_threads}"
         )
         agent.run(seconds=seconds, max_frames=max_frames)
     finally:

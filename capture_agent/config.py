@@ -64,6 +64,16 @@ class AgentSettings(LayeredSettings):
     process_priority: Literal["normal", "high"] = Field(
         default="normal", description="high: nice −10 / HIGH_PRIORITY_CLASS"
     )
+    helper_threads: Literal["batch", "normal"] = Field(
+        default="batch",
+        description="batch: the agent's helper threads are SCHED_BATCH and never preempt the capture loop (Linux)",
+    )
+    resize_threads: int = Field(
+        default=1,
+        ge=0,
+        le=64,
+        description="OpenCV threads for the resize (0: OpenCV's default, one per core)",
+    )
     gil_switch_interval_s: float = Field(
         default=0.0005, gt=0.0, le=0.1, description="sys.setswitchinterval for the agent"
     )

@@ -55,6 +55,11 @@ class AgentPublisher:
         self._frame.put(encode_frame(meta, image))
         self.frames += 1
 
+    def frame_payload(self, payload: bytes) -> None:
+        """Put a frame already encoded (``protocol.frame_codec``: ``encode_frame`` or a ``FramePacker``)."""
+        self._frame.put(payload)
+        self.frames += 1
+
     def telemetry(self, t: Telemetry) -> None:
         """The player car on keys.telemetry(car); other cars (``<car>-<index>``) on their own keys."""
         if t.car_id == self.car:
