@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch import nn
 
 from inference_server.models.base import save_checkpoint
+from inference_server.models.layers import SpatialMaxPool
 from inference_server.models.registry import (
     CONFIGURATION_NAMES,
     build_model,
@@ -157,3 +161,17 @@ def test_shipped_checkpoint_loads_and_predicts():
         with torch.no_grad():
             cp = model(model.normalise(frames))
         assert cp.shape == (1, md.bezier_order + 1, 2) and torch.isfinite(cp).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    k=st.integers(1, 4),
+    shape=st.tuples(st.integers(1, 2), st.integers(1, 3), st.integers(1, 3), st.integers(4, 9), st.integers(4, 9)),
+    dtype=st.sampled_from([torch.float32, torch.bfloat16]),
+    seed=st.integers(0, 2**16),
+)
+def test_spatial_max_pool_equals_maxpool3d(k, shape, dtype, seed):
+    """The 3D branch's separable pooling gives exactly nn.MaxPool3d((1, k, k), stride 1)."""
+    x = torch.randn(*shape, generator=torch.Generator().manual_seed(seed)).to(dtype)
+    ref = nn.MaxPool3d((1, k, k), stride=1)(x.float()).to(dtype)
+    assert torch.equal(SpatialMaxPool(k)(x), ref)
