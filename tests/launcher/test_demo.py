@@ -17,15 +17,17 @@ from tests.inference_server.serving_helpers import small_model, wait_for
 
 
 def _children(pid: int) -> set[int]:
-    """Processes whose parent is ``pid`` (the role processes), from /proc."""
+    """The role processes ``pid`` started, from /proc (not Python's own helpers: the shared-memory
+    resource tracker the demo's process starts when it first opens the simulator's screen)."""
     kids = set()
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
             try:
                 stat = (d / "stat").read_text()
+                cmdline = (d / "cmdline").read_bytes()
             except OSError:
                 continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid and b"launcher.main" in cmdline:
                 kids.add(int(d.name))
     return kids
 
