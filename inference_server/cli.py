@@ -13,6 +13,9 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
+    from typing import get_args
+
+    from inference_server.config import Accel
     from protocol.zenoh_config import add_zenoh_arguments
 
     p = subparsers.add_parser(
@@ -28,7 +31,7 @@ def register(subparsers) -> None:
     p.add_argument("--device", help="auto | cpu | cuda | cuda:N (default auto)")
     p.add_argument(
         "--accel",
-        choices=["auto", "eager", "jit", "bf16", "onnx"],
+        choices=list(get_args(Accel)),
         help="inference path (default auto: fastest path matching eager fp32)",
     )
     p.add_argument("--threads", type=int, help="torch intra-op threads (default 0 = min(cores, 4))")

@@ -18,7 +18,7 @@ from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 
-Accel = Literal["auto", "eager", "jit", "bf16", "onnx"]
+Accel = Literal["auto", "eager", "bf16", "compile", "halves", "onnx"]
 
 
 class ServerSettings(LayeredSettings):

@@ -1,7 +1,8 @@
 """The model on its device behind one small interface: preprocess, encode one frame at a time, run the head.
 
-Several execution paths ("accel") compute the same function: eager fp32, ``torch.jit.trace``,
-bf16 autocast (worth it for the 3D-conv models on CPU) and onnxruntime. ``auto`` measures each
+Several execution paths ("accel") compute the same function: eager fp32,
+bf16 autocast (worth it for the 3D-conv models on CPU), bf16 with the 3D branch compiled by
+inductor (``compile``; ``halves``: as two column halves on two cores) and onnxruntime. ``auto`` measures each
 candidate on a dummy window at start-up, drops any whose output strays from eager fp32, and keeps
 the fastest, so the default is the fastest *correct* path on this machine.
 """
@@ -9,6 +10,7 @@ the fastest, so the default is the fastest *correct* path on this machine.
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import os
 import tempfile
@@ -27,7 +29,7 @@ from inference_server.models.base import DrivingModel, ModelMetadata
 log = logging.getLogger("deepracing.server")
 
 # relative error allowed against eager fp32 (bf16 keeps 8 mantissa bits)
-_TOLERANCE = {"eager": 0.0, "jit": 1e-4, "onnx": 1e-3, "bf16": 5e-2}
+_TOLERANCE = {"eager": 0.0, "onnx": 1e-3, "bf16": 5e-2, "compile": 5e-2, "halves": 5e-2}
 
 
 def resolve_device(device: str) -> torch.device:
@@ -49,11 +51,6 @@ def configure_threads(threads: int, interop_threads: int = 1) -> int:
     return n
 
 
-def _fp32_pool_hook(module: nn.Module, args: tuple) -> tuple:
-    # AvgPool3d has no bf16 CPU kernel: run that one layer in fp32 (autocast re-casts the next conv)
-    return tuple(a.float() if isinstance(a, torch.Tensor) and a.dtype == torch.bfloat16 else a for a in args)
-
-
 @dataclass
 class _Path:
     name: str
@@ -61,12 +58,16 @@ class _Path:
     head: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
     cleanup: list = field(default_factory=list)
     set_threads: Callable[[int], None] = torch.set_num_threads
+    threads: tuple[int, ...] | None = None  # the intra-op thread counts it runs with; None = any
 
 
 class _EncodeWrap(nn.Module):
     def __init__(self, model: DrivingModel):
         super().__init__()
         self.m = model
+        # the ONNX exporter puts a module back in its own mode after the export, and a new module is in
+        # training mode: that flipped the served model's batch norm into training (batch statistics)
+        self.eval()
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         return self.m.encode_frames(frames)
@@ -76,6 +77,7 @@ class _HeadWrap(nn.Module):
     def __init__(self, model: DrivingModel):
         super().__init__()
         self.m = model
+        self.eval()  # see _EncodeWrap
 
     def forward(self, features: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
         return self.m.head(features, frames)
@@ -115,35 +117,73 @@ class Engine:
 
     def _bf16(self) -> _Path:
         for m in self.model.modules():
-            if isinstance(m, (nn.AvgPool3d, nn.AdaptiveAvgPool3d)) and not getattr(m, "_dr_fp32_hook", False):
-                m.register_forward_pre_hook(_fp32_pool_hook)
-                m._dr_fp32_hook = True
             if isinstance(m, nn.Conv3d):
                 # oneDNN's bf16 conv3d is ~1.5x faster on channels-last weights (same values, other layout)
                 m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last_3d)
+        return self._autocast_path("bf16", self.model)
+
+    def _autocast_path(self, name: str, model: DrivingModel, **kw) -> _Path:
         dev = self.device.type
 
         def encode(x: torch.Tensor) -> torch.Tensor:
             with torch.autocast(dev, dtype=torch.bfloat16):
-                return self.model.encode_frames(x)
+                return model.encode_frames(x)
 
         def head(f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
             with torch.autocast(dev, dtype=torch.bfloat16):
-                return self.model.head(f, x).float()
+                return model.head(f, x).float()
 
         # bf16 features are cached as they come; the head autocasts anyway
-        return _Path("bf16", encode, head)
+        return _Path(name, encode, head, **kw)
 
-    def _jit(self) -> _Path:
-        x = self.dummy_frames(2)
-        f = self.model.encode_frames(x)
-        win = self.dummy_frames(2 * self.context).view(2, self.context, *x.shape[1:])
-        feats = f.new_zeros(2, self.context, f.shape[-1])
-        with warnings_as_log():
-            enc = torch.jit.trace(_EncodeWrap(self.model), (x,), check_trace=False)
-            head = torch.jit.trace(_HeadWrap(self.model), (feats, win), check_trace=False)
-        enc, head = torch.jit.freeze(enc.eval()), torch.jit.freeze(head.eval())
-        return _Path("jit", enc, head)
+    def _video_branch(self) -> nn.Module:
+        video = getattr(self.model, "video", None)
+        if video is None:
+            raise ValueError("only a 3D-conv model has a branch worth compiling")
+        if self.device.type != "cpu":
+            raise ValueError("the compiled 3D branch is built for the CPU here")
+        return video
+
+    def _window(self) -> tuple[int, ...]:
+        return (1, self.context, 3, *self.shape[:2])
+
+    def _compile(self) -> _Path:
+        """bf16 autocast with the 3D branch compiled (compiled_3d.py). Inductor bakes the thread count
+        into its kernels: one compile per thread count."""
+        from inference_server.compiled_3d import WindowByWindow, compile_frozen
+
+        video = self._video_branch()
+        branches: dict[int, nn.Module] = {}
+        current: list[nn.Module] = []
+
+        def set_threads(k: int) -> None:
+            torch.set_num_threads(k)
+            if k not in branches:
+                log.info("compiling the 3D branch for %d thread(s) (≈ 5–25 s; cached on disk after)", k)
+                example = torch.zeros(self._window(), dtype=torch.bfloat16)
+                branches[k] = compile_frozen(copy.deepcopy(video).to(torch.bfloat16), example)
+            current[:] = [branches[k]]
+
+        set_threads(torch.get_num_threads())
+        model = copy.deepcopy(self.model).to(torch.bfloat16)  # autocast then has no weights to cast per call
+        model.video = WindowByWindow(current)
+        return self._autocast_path("compile", model, set_threads=set_threads)
+
+    def _halves(self) -> _Path:
+        """As ``compile``, with the 3D branch as two column halves on two cores (video_halves.py)."""
+        from inference_server.compiled_3d import HalvesBranch
+        from inference_server.video_halves import plan_halves
+
+        self._video_branch()
+        if (os.cpu_count() or 1) < 2:
+            raise ValueError("two column halves need two cores")
+        log.info("compiling the 3D branch as two column halves (≈ 10–40 s; cached on disk after)")
+        torch.set_num_threads(1)
+        model = copy.deepcopy(self.model).to(torch.bfloat16)
+        model.video = HalvesBranch(model.video, plan_halves(model.video, self.shape[1]), self._window())
+        return self._autocast_path(
+            "halves", model, set_threads=lambda k: torch.set_num_threads(1), threads=(1,), cleanup=[model.video]
+        )
 
     def _onnx(self) -> _Path:
         import onnxruntime as ort
@@ -205,8 +245,8 @@ class Engine:
         if accel != "auto":
             return [accel]
         names = ["eager", "bf16"]
-        if not self.metadata.use_3d:  # tracing gains nothing on the conv3d-bound models
-            names.append("jit")
+        if self.metadata.use_3d and self.device.type == "cpu":
+            names += ["compile", "halves"]
         if self.device.type == "cpu":
             names.append("onnx")
         return names
@@ -244,7 +284,7 @@ class Engine:
             from protocol.errors import UsageError
 
             raise UsageError(f"--accel {accel} is not usable for this model: {self.rejected.get(accel)}")
-        combos = {(n, k): p for n, p in ok.items() for k in self._thread_options}
+        combos = {(n, k): p for n, p in ok.items() for k in (p.threads or self._thread_options)}
         timings = self._time_paths(combos) if len(combos) > 1 else dict.fromkeys(combos, float("nan"))
         best, k = min(timings, key=timings.get) if len(combos) > 1 else next(iter(combos), ("eager", self.threads))
         self.path_timings_ms = {f"{n}@{t}" if len(self._thread_options) > 1 else n: v for (n, t), v in timings.items()}
