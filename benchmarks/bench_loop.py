@@ -1,6 +1,7 @@
 """Closed-loop latency through the real processes: frame capture → command applied by the agent.
 
-For each model configuration it starts, on loopback, the simulator (joystick driver, realtime),
+For each model configuration it starts, on loopback, the simulator (joystick driver, realtime, its
+screen the model's input size as in `deepracing demo` unless `--screen-size` says otherwise),
 the capture agent, the inference server and the controller as separate processes joined by a
 Zenoh router in this process, lets the controller drive from the server's predictions and
 measures per frame:
@@ -54,7 +55,16 @@ def checkpoint_for(name: str, out: Path) -> tuple[Path, str]:
     return path, "random init (latency does not depend on the weights)"
 
 
-def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path, accel: str | None) -> dict:
+def run_loop(
+    name: str,
+    ckpt: Path,
+    seconds: float,
+    warm_s: float,
+    log_dir: Path,
+    accel: str | None,
+    screen: str | None,
+    threads: int | None = None,
+) -> dict:
     import zenoh
 
     from launcher.demo import (
@@ -64,6 +74,7 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
         _subscribe,
         free_tcp_port,
         free_udp_port,
+        model_screen_size,
         remove_shm,
         stop_roles,
     )
@@ -87,6 +98,8 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
             "1000",
             "--screen",
             inst,
+            "--screen-size",
+            screen or model_screen_size(ckpt),
             "--joystick",
             inst,
             "--udp",
@@ -105,6 +118,7 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
             "--status-interval",
             "0",
             *(["--accel", accel] if accel else []),
+            *(["--threads", str(threads)] if threads else []),
         ],
         "agent": [
             "agent",
@@ -152,7 +166,8 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
         applied = np.array(probe.applied_ms)
         server_line = next((ln for ln in roles["server"].tail(40).splitlines() if "paths tried" in ln), "")
         names = ("transport_ms", "queue_ms", "preprocess_ms", "model_ms", "controller_ms")
-        breakdown = {n: pct(np.array([getattr(t, n) for t in stages if getattr(t, n) is not None]), 50) for n in names}
+        series = {n: np.array([getattr(t, n) for t in stages if getattr(t, n) is not None]) for n in names}
+        breakdown = {n: (pct(v, 50), pct(v, 99)) for n, v in series.items()}
         return {
             "breakdown": breakdown,
             "applied": applied,
@@ -161,6 +176,7 @@ def run_loop(name: str, ckpt: Path, seconds: float, warm_s: float, log_dir: Path
             "rate": n_pred / elapsed,
             "unmatched": probe.unmatched,
             "server": server_line.split(": ", 1)[-1],
+            "screen": argv["sim"][argv["sim"].index("--screen-size") + 1],
         }
     finally:
         stop_roles([roles[n] for n in ("controller", "agent", "server", "sim")])
@@ -198,7 +214,13 @@ def main() -> int:
     ap.add_argument("--warm", type=float, default=3.0)
     ap.add_argument("--cars", type=int, default=4)
     ap.add_argument("--accel", default=None)
+    ap.add_argument("--threads", type=int, help="the server's intra-op threads (default: its own choice)")
     ap.add_argument("--skip-cars", action="store_true")
+    ap.add_argument(
+        "--screen-size",
+        help="simulator screen WxH (default: the model's input size, as `deepracing demo`; 1280x720 adds the "
+        "agent's downscale and a bigger render to the loop)",
+    )
     args = ap.parse_args()
     print(
         f"bench_loop: {os.cpu_count()} CPU core(s), load average {os.getloadavg()[0]:.1f}; "
@@ -208,7 +230,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         for name in args.configs:
             ckpt, origin = checkpoint_for(name, Path(tmp))
-            r = run_loop(name, ckpt, args.seconds, args.warm, Path(tmp), args.accel)
+            r = run_loop(name, ckpt, args.seconds, args.warm, Path(tmp), args.accel, args.screen_size, args.threads)
             a, s = r["applied"], r["sent"]
             p50, p99 = pct(a, 50), pct(a, 99)
             target = TARGETS.get(name, (None, None))
@@ -219,7 +241,7 @@ def main() -> int:
             if target[1] is not None:
                 verdict.append(f"p99 target ≤ {target[1]} ms: {'met' if p99 <= target[1] else 'MISSED'}")
                 ok &= p99 <= target[1]
-            print(f"{name:12s} ({origin}); server {r['server']}")
+            print(f"{name:12s} ({origin}); screen {r['screen']}; server {r['server']}")
             print(
                 f"  capture → command applied  p50 {p50:6.2f} ms  p99 {p99:6.2f} ms  (n={a.size}, "
                 f"unmatched {r['unmatched']}); ratio to paper 61 ms: p50 {p50 / PAPER_LOOP_MS:.3f}, "
@@ -229,7 +251,10 @@ def main() -> int:
                 f"  capture → command sent     p50 {pct(s, 50):6.2f} ms  p99 {pct(s, 99):6.2f} ms; server model "
                 f"p50 {pct(r['model'], 50):.2f} ms; loop rate {r['rate']:.1f} Hz; " + "; ".join(verdict)
             )
-            print("  stage p50 (ms): " + ", ".join(f"{k[:-3]} {v:.2f}" for k, v in r["breakdown"].items()))
+            print(
+                "  stage p50 / p99 (ms): "
+                + ", ".join(f"{k[:-3]} {a:.2f} / {b:.2f}" for k, (a, b) in r["breakdown"].items())
+            )
         if not args.skip_cars:
             import zenoh
             from bench_server import free_port, run_cars, start_server, wait_ready
