@@ -175,3 +175,18 @@ def test_box_stage_equals_opencv_integer_area() -> None:
         assert (box._nx, box._ny, box._kx, box._ky) == (0, 0, *k), box.describe()
         want = cv2.resize(src, (50, 30), interpolation=cv2.INTER_AREA)
         assert np.abs(box(src).astype(int) - want.astype(int)).max() <= 1, k
+
+
+@pytest.mark.parametrize("src", [(1280, 720), (1920, 1080), (2560, 1440), (800, 600)])
+def test_banded_resize_is_the_one_pass_resize(src) -> None:
+    """Large frames are resized in horizontal bands (cache-sized); the pixels must not change."""
+    img = _scene(src[1], src[0])
+    banded, whole = AreaResizer(src, (200, 66)), AreaResizer(src, (200, 66), band_bytes=None)
+    if src[0] * src[1] * 3 > 1_500_000 and src != (800, 600):
+        assert banded._bands > 1 and "bands" in banded.describe()
+    out = np.zeros((66, 200, 3), np.uint8)
+    assert banded(img, out) is out
+    assert np.array_equal(out, whole(img))
+    assert np.array_equal(banded(img), whole(img))
+    # a crop of another size goes through its own plan, not the bands of the full frame
+    assert banded(img[:, : src[0] // 2 * 2 - 2]).shape == (66, 200, 3)
