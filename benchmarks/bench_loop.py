@@ -13,7 +13,8 @@ measures per frame:
 
 Then 4 cars on one server: this process publishes 60 Hz frames for 4 cars (4 real simulators and
 agents would not fit beside the server on a 2-core box) and reports each car's prediction rate.
-Baseline: the paper's 61 ms control loop (GTX 1080Ti); ratios are printed beside the figures.
+The server runs with one intra-op thread (`--threads`; it shares the 2 cores with the other roles),
+its inference path its own `auto` choice. Baseline: the paper's 61 ms control loop (GTX 1080Ti); ratios are printed beside the figures.
 
     .venv/bin/python benchmarks/bench_loop.py [--configs bezier bezier_no3d] [--seconds 15]
 """
@@ -214,8 +215,15 @@ def main() -> int:
     ap.add_argument("--warm", type=float, default=3.0)
     ap.add_argument("--cars", type=int, default=4)
     ap.add_argument("--accel", default=None)
-    ap.add_argument("--threads", type=int, help="the server's intra-op threads (default: its own choice)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="the server's intra-op threads (default 1: the server shares 2 cores with the simulator, agent and "
+        "controller, where a second intra-op thread stalls at every barrier; 0 = the server's own choice)",
+    )
     ap.add_argument("--skip-cars", action="store_true")
+    ap.add_argument("--skip-loop", action="store_true", help="only the 4-car part")
     ap.add_argument(
         "--screen-size",
         help="simulator screen WxH (default: the model's input size, as `deepracing demo`; 1280x720 adds the "
@@ -228,7 +236,7 @@ def main() -> int:
     )
     ok = True
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
-        for name in args.configs:
+        for name in [] if args.skip_loop else args.configs:
             ckpt, origin = checkpoint_for(name, Path(tmp))
             r = run_loop(name, ckpt, args.seconds, args.warm, Path(tmp), args.accel, args.screen_size, args.threads)
             a, s = r["applied"], r["sent"]
@@ -264,7 +272,7 @@ def main() -> int:
             for name in args.configs:
                 ckpt, origin = checkpoint_for(name, Path(tmp))
                 port = free_port()
-                proc = start_server(ckpt, port, args.accel or "auto", 0)
+                proc = start_server(ckpt, port, args.accel or "auto", args.threads)
                 sess = zenoh.open(zenoh.Config.from_json5(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"]).to_json5()))
                 try:
                     wait_ready(sess, f"bench{port}", proc)

@@ -26,12 +26,22 @@ def compile_frozen(module: nn.Module, example: torch.Tensor) -> nn.Module:
     """``module`` compiled with frozen weights, compiled now (its first call) on ``example``."""
     import torch._inductor.config as inductor_config
 
-    # the config in force at torch.compile() is the one its compile uses; inductor's own imports raise
-    # torch.jit deprecation warnings (torch internals, not calls of ours): logged, as for the exporter
-    with inductor_config.patch(freezing=True), torch.inference_mode(), warnings_as_log():
+    # the config in force at torch.compile() is the one its compile uses
+    with inductor_config.patch(freezing=True), warnings_as_log():
         compiled = torch.compile(module, dynamic=False)
-        compiled(example.clone())  # an inference tensor, as served: its dispatch keys are guarded too
+        warm(compiled, example)
     return compiled
+
+
+def warm(compiled: nn.Module, example: torch.Tensor) -> None:
+    """A first call, as served (an inference tensor: its dispatch keys are guarded too). On another
+    thread than the compiling one this shows no thread-local state differs (no recompile)."""
+    import torch._inductor.config as inductor_config
+
+    # inductor's own imports raise torch.jit deprecation warnings (torch internals, not calls of
+    # ours): logged, as for the ONNX exporter
+    with inductor_config.patch(freezing=True), torch.inference_mode(), warnings_as_log():
+        compiled(example.clone())
 
 
 def _bf16_batch(frames: torch.Tensor) -> torch.Tensor:
@@ -53,33 +63,39 @@ class WindowByWindow(nn.Module):
 
 
 class HalvesBranch(nn.Module):
-    """Stands in for the model's 3D branch: the left column half on the calling thread, the right one
-    on a worker thread at the same time, one intra-op thread each (see video_halves.py)."""
+    """Stands in for the model's 3D branch on two cores, one intra-op thread each: a single window as
+    two column halves (video_halves.py), the calling thread doing the left one while a worker does
+    the right; a batch of windows as two halves of the batch, each window whole."""
 
     def __init__(self, video: VideoEncoder, plan: HalvesPlan, window: tuple[int, ...]):
         super().__init__()
         self.video, self.plan = video, plan
         self._pool = ThreadPoolExecutor(
-            1, thread_name_prefix="deepracing-3d-right", initializer=torch.set_num_threads, initargs=(1,)
+            1, thread_name_prefix="deepracing-3d", initializer=torch.set_num_threads, initargs=(1,)
         )
         example = torch.zeros(window, dtype=torch.bfloat16)
-        # each half is compiled on the thread that runs it, so its first real call meets the same state
+        # each graph is compiled (or warmed) on the thread that runs it, so its first real call meets
+        # the same thread-local state and never recompiles
         self._left = compile_frozen(HalfColumnSum(video, plan.left_input, plan.left_keep), example)
+        self._whole = compile_frozen(video, example)
         self._right = self._pool.submit(
             compile_frozen, HalfColumnSum(video, plan.right_input, plan.right_keep), example
         ).result()
+        self._pool.submit(warm, self._whole, example).result()
 
-    def _rights(self, x: torch.Tensor) -> torch.Tensor:
-        with torch.inference_mode():
-            return torch.cat([self._right(x[i : i + 1]) for i in range(x.shape[0])])
+    def _each(self, graph: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode(), torch.autocast(x.device.type, enabled=False):
+            return torch.cat([graph(x[i : i + 1]) for i in range(x.shape[0])])
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         x = _bf16_batch(frames)
-        with torch.autocast(x.device.type, enabled=False):
-            right = self._pool.submit(self._rights, x)
-            left = torch.cat([self._left(x[i : i + 1]) for i in range(x.shape[0])])
-            right_sums = right.result()
-        return combine_halves(self.video, left, right_sums, self.plan)
+        if x.shape[0] == 1:
+            right = self._pool.submit(self._each, self._right, x)
+            left = self._each(self._left, x)
+            return combine_halves(self.video, left, right.result(), self.plan)
+        k = (x.shape[0] + 1) // 2
+        rest = self._pool.submit(self._each, self._whole, x[k:])
+        return torch.cat([self._each(self._whole, x[:k]), rest.result()])
 
     def cleanup(self) -> None:
         self._pool.shutdown(wait=False)
