@@ -223,9 +223,10 @@ def test_safe_until_ready_then_follows_then_fails_safe_on_server_kill_and_resume
     loop.start_source(name="fake2")
     got = first_normal(loop, t_back, 15.0)
     assert got, "commands did not resume after a server came back"
-    with loop.lock:
-        first_pred_back = next(p for p in loop.predictions if p[0] >= t_back)
-    assert got[0] >= first_pred_back[0] and got[1].steer > 0
+    # it follows a prediction of the new server: compare the capture time it carries, not arrival
+    # times (the command can reach this process a moment before the prediction it follows does)
+    assert got[1].capture_time_ns >= t_back and got[1].steer > 0
+    assert wait_for(lambda: any(cap == got[1].capture_time_ns for _, cap in loop.predictions), 2.0)
 
 
 @pytest.mark.timeout(120)
