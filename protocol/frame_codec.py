@@ -53,10 +53,20 @@ def encode_frame(meta: FrameMeta, image: bytes | bytearray | memoryview | np.nda
         if meta.encoding == "raw" and (*image.shape[:2], image.shape[2] if image.ndim == 3 else 1) != expected:
             raise ValueError(f"image shape {image.shape} does not match meta {expected}")
         image = np.ascontiguousarray(image, dtype=np.uint8).data
-    car = meta.car_id.encode()
+    car = _car_bytes(meta.car_id)
+    return _pack(_fixed_fields(meta), meta.frame_id, meta.capture_time_ns, meta.session_time, car, image)
+
+
+def _car_bytes(car_id: str) -> bytes:
+    car = car_id.encode()
     if len(car) > 255:
         raise ValueError("car id longer than 255 bytes")
-    header = _HEADER.pack(
+    return car
+
+
+def _fixed_fields(meta: FrameMeta) -> tuple:
+    """The header fields that stay the same for every frame of one stream."""
+    return (
         MAGIC,
         VERSION,
         _ENCODINGS.index(meta.encoding),
@@ -64,12 +74,12 @@ def encode_frame(meta: FrameMeta, image: bytes | bytearray | memoryview | np.nda
         meta.channels,
         meta.width,
         meta.height,
-        meta.frame_id,
-        meta.capture_time_ns,
-        math.nan if meta.session_time is None else meta.session_time,
-        len(car),
     )
-    return b"".join((header, car, image))
+
+
+def _pack(fixed: tuple, frame_id: int, capture_time_ns: int, session_time: float | None, car: bytes, image) -> bytes:
+    st = math.nan if session_time is None else session_time
+    return b"".join((_HEADER.pack(*fixed, frame_id, capture_time_ns, st, len(car)), car, image))
 
 
 class FramePacker:
@@ -100,20 +110,9 @@ class FramePacker:
             encoding=encoding,
             pixel_format=pixel_format,
         )
-        car = meta.car_id.encode()
-        if len(car) > 255:
-            raise ValueError("car id longer than 255 bytes")
         self.meta = meta
-        self._car = car
-        self._fixed = (
-            MAGIC,
-            VERSION,
-            _ENCODINGS.index(meta.encoding),
-            _PIXEL_FORMATS.index(meta.pixel_format),
-            meta.channels,
-            meta.width,
-            meta.height,
-        )
+        self._car = _car_bytes(meta.car_id)
+        self._fixed = _fixed_fields(meta)
         self._raw_bytes = width * height * channels if encoding == "raw" else None
 
     def pack(
@@ -131,14 +130,7 @@ class FramePacker:
             raise ValueError(f"raw image of {data.nbytes} bytes, the packer's size needs {self._raw_bytes}")
         if frame_id < 0 or capture_time_ns < 0:
             raise ValueError("frame id and capture time must be ≥ 0")
-        header = _HEADER.pack(
-            *self._fixed,
-            frame_id,
-            capture_time_ns,
-            math.nan if session_time is None else session_time,
-            len(self._car),
-        )
-        return b"".join((header, self._car, data))
+        return _pack(self._fixed, frame_id, capture_time_ns, session_time, self._car, data)
 
 
 def decode_frame(payload: bytes | bytearray | memoryview) -> DecodedFrame:
