@@ -99,14 +99,21 @@ def run_cars(session, cars: int, rate_hz: float, seconds: float) -> dict:
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (66, 200, 3), dtype=np.uint8) for _ in range(8)]
     period = 1.0 / rate_hz
+    # separate agents are not in phase: car k publishes k/cars of a period after car 0 (a burst of all
+    # cars at once from this one process, which shares the cores with the server, reached the server
+    # split in two and gave two cars 37 Hz and two 22 Hz)
+    slot = period / len(pubs)
+    order = list(pubs.items())
     start = time.monotonic()
-    i = 0
+    sent = 0
     while time.monotonic() - start < seconds:
-        for car, pub in pubs.items():
-            meta = FrameMeta(car_id=car, frame_id=i, capture_time_ns=time.monotonic_ns(), width=200, height=66)
-            pub.put(encode_frame(meta, images[i % len(images)]))
-        i += 1
-        time.sleep(max(0.0, start + i * period - time.monotonic()))
+        i, k = divmod(sent, len(order))
+        time.sleep(max(0.0, start + i * period + k * slot - time.monotonic()))
+        car, pub = order[k]
+        meta = FrameMeta(car_id=car, frame_id=i, capture_time_ns=time.monotonic_ns(), width=200, height=66)
+        pub.put(encode_frame(meta, images[i % len(images)]))
+        sent += 1
+    i = sent // len(order)
     time.sleep(0.3)
     sub.undeclare()
     for p in pubs.values():

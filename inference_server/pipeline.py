@@ -61,11 +61,8 @@ class Pipeline:
         self._warn = RateLimitedLog()
         self._max_time_gap_ns = int(settings.max_time_gap_s * 1e9)
 
-    def drop(self, reason: str, n: int = 1) -> None:
-        self.metrics.frames_dropped.labels(reason).inc(n)
-
-    def step(self, arrivals: list[Arrival], publish: Callable[[str, Prediction], None]) -> int:
-        """Process one batch of arrivals; returns the number of predictions published."""
+    def _ingest(self, arrivals: list[Arrival], stamps: dict[str, tuple[int, int]]) -> None:
+        """Decode, preprocess and encode (one batch) the arrivals and push them into their cars' windows."""
         t_pick = time.monotonic_ns()
         good: list[tuple[Arrival, FrameMeta, np.ndarray]] = []
         for a in arrivals:
@@ -79,7 +76,7 @@ class Pipeline:
                 continue
             good.append((a, frame.meta, img))
         if not good:
-            return 0
+            return
         x = self.engine.preprocess(np.stack([g[2] for g in good]))
         t_pre = time.monotonic_ns()
         feats = self.engine.encode(x)
@@ -88,6 +85,30 @@ class Pipeline:
             if s.push(meta, x[i], feats[i], a.receive_ns, self.settings.max_frame_gap, self._max_time_gap_ns):
                 self.metrics.window_resets.inc()
             self.metrics.frames_in.labels(a.car).inc()
+            stamps[a.car] = (t_pick, t_pre)
+
+    def drop(self, reason: str, n: int = 1) -> None:
+        self.metrics.frames_dropped.labels(reason).inc(n)
+
+    def step(
+        self,
+        arrivals: list[Arrival],
+        publish: Callable[[str, Prediction], None],
+        more: Callable[[], list[Arrival]] | None = None,
+    ) -> int:
+        """Process one batch of arrivals; returns the number of predictions published.
+
+        ``more`` hands over what arrived while this step decoded and encoded: those frames join the
+        same head batch. Cars that publish together arrive a fraction of a millisecond apart; without
+        this, the first car's frame started the step alone and the others always rode in the next one
+        (4 cars with the 3D model: two at 31 Hz, two at 19 Hz). Nothing waits for them."""
+        stamps: dict[str, tuple[int, int]] = {}  # car → (picked up, preprocessed) for its timing
+        self._ingest(arrivals, stamps)
+        late = more() if more is not None else []
+        if late:
+            self._ingest(late, stamps)
+        if not stamps:
+            return 0
         ready = [s for s in self.sessions.sessions.values() if s.ready]
         self.metrics.cars.set(len(self.sessions))
         published = 0
@@ -109,6 +130,7 @@ class Pipeline:
                     self._warn.warning("nan", "car %s: the model produced non-finite output; not published", s.car_id)
                     continue
                 meta, recv = s.last_meta, s.last_receive_ns
+                t_pick, t_pre = stamps.get(s.car_id, (recv, recv))
                 timing = Timing(
                     transport_ms=(recv - meta.capture_time_ns) / 1e6,
                     queue_ms=(t_pick - recv) / 1e6,

@@ -97,11 +97,10 @@ class ZenohNode:
             with self._cond:
                 if not self._pending:
                     self._cond.wait(timeout=0.25)
-                pending, self._pending = self._pending, {}
-            arrivals = [a for q in pending.values() for a in q]
+            arrivals = self._take_pending()
             if arrivals:
                 try:
-                    self.pipeline.step(arrivals, self._publish)
+                    self.pipeline.step(arrivals, self._publish, more=self._take_pending)
                 except Exception:  # a bug must not take the serving loop down; it is logged and counted
                     self.errors += 1
                     self.pipeline.drop("internal_error", len(arrivals))
@@ -115,6 +114,11 @@ class ZenohNode:
                         pub.undeclare()
                     log.info("car %s idle for %.1f s: session closed", car, self.pipeline.settings.idle_timeout_s)
                 self.pipeline.metrics.cars.set(len(self.pipeline.sessions))
+
+    def _take_pending(self) -> list[Arrival]:
+        with self._cond:
+            pending, self._pending = self._pending, {}
+        return [a for q in pending.values() for a in q]
 
     def _publish(self, car: str, pred: Prediction) -> None:
         pub = self._publishers.get(car)

@@ -85,6 +85,23 @@ def test_cars_ready_together_share_one_head_batch_and_garbage_is_counted():
     assert drops == {"malformed_frame": 1, "wrong_shape": 1}
 
 
+def test_frames_that_arrive_while_a_step_encodes_join_its_head_batch():
+    """Cars publishing together arrive µs apart: the later ones must not always wait a whole step."""
+    engine = Engine(small_model("bezier_no3d"), "cpu", "eager", 1)
+    metrics = ServerMetrics()
+    pipe = Pipeline(engine, settings(), metrics)
+    cars = ("a", "b", "c", "d")
+    published: list[str] = []
+    for i in range(engine.context):
+        late = [[Arrival(car, frame_bytes(car, i)[0], 0) for car in cars[1:]]]
+        n = pipe.step([Arrival("a", frame_bytes("a", i)[0], 0)], lambda car, p: published.append(car), late.pop)
+        assert not late  # handed over exactly once
+    assert n == 4 and sorted(published) == sorted(cars)
+    batch = {s.name: s.value for m in metrics.batch.collect() for s in m.samples}
+    assert batch["deepracing_server_batch_size_count"] == 1 and batch["deepracing_server_batch_size_sum"] == 4
+    assert pipe.step([], lambda *_: None, lambda: []) == 0
+
+
 def test_settings_precedence_defaults_file_env_flags(tmp_path, monkeypatch):
     cfg = tmp_path / "server.toml"
     cfg.write_text(
