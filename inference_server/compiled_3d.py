@@ -9,6 +9,7 @@ on disk for the next start.
 
 from __future__ import annotations
 
+import copy
 import logging
 from concurrent.futures import ThreadPoolExecutor
 
@@ -81,7 +82,9 @@ class HalvesBranch(nn.Module):
         self._right = self._pool.submit(
             compile_frozen, HalfColumnSum(video, plan.right_input, plan.right_keep), example
         ).result()
-        self._pool.submit(warm, self._whole, example).result()
+        # the worker's own copy: one compiled graph called from two threads at once ran them in turn
+        # (2 windows: 20 ms instead of 10)
+        self._whole_worker = self._pool.submit(compile_frozen, copy.deepcopy(video), example).result()
 
     def _each(self, graph: nn.Module, x: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode(), torch.autocast(x.device.type, enabled=False):
@@ -94,7 +97,7 @@ class HalvesBranch(nn.Module):
             left = self._each(self._left, x)
             return combine_halves(self.video, left, right.result(), self.plan)
         k = (x.shape[0] + 1) // 2
-        rest = self._pool.submit(self._each, self._whole, x[k:])
+        rest = self._pool.submit(self._each, self._whole_worker, x[k:])
         return torch.cat([self._each(self._whole, x[:k]), rest.result()])
 
     def cleanup(self) -> None:
