@@ -14,7 +14,8 @@ measures per frame:
 Then 4 cars on one server: this process publishes 60 Hz frames for 4 cars (4 real simulators and
 agents would not fit beside the server on a 2-core box) and reports each car's prediction rate.
 The server runs with one intra-op thread (`--threads`; it shares the 2 cores with the other roles),
-its inference path its own `auto` choice. Baseline: the paper's 61 ms control loop (GTX 1080Ti); ratios are printed beside the figures.
+its inference path its own `auto` choice. Baseline: the paper's 61 ms control loop (GTX 1080Ti);
+ratios are printed beside the figures.
 
     .venv/bin/python benchmarks/bench_loop.py [--configs bezier bezier_no3d] [--seconds 15]
 """
@@ -82,6 +83,7 @@ def run_loop(
     from protocol.zenoh_config import ZenohSettings
 
     inst = uuid.uuid4().hex[:12]
+    screen_size = screen or model_screen_size(ckpt)
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     udp = free_udp_port()
     router = zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="router", listen=[ep]).to_json5()))
@@ -100,7 +102,7 @@ def run_loop(
             "--screen",
             inst,
             "--screen-size",
-            screen or model_screen_size(ckpt),
+            screen_size,
             "--joystick",
             inst,
             "--udp",
@@ -177,7 +179,7 @@ def run_loop(
             "rate": n_pred / elapsed,
             "unmatched": probe.unmatched,
             "server": server_line.split(": ", 1)[-1],
-            "screen": argv["sim"][argv["sim"].index("--screen-size") + 1],
+            "screen": screen_size,
         }
     finally:
         stop_roles([roles[n] for n in ("controller", "agent", "server", "sim")])

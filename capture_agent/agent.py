@@ -69,8 +69,7 @@ class Agent:
         self.feeder = None
         self.source = None
         self.applier = None
-        self._packer_obj: FramePacker | None = None
-        self._packer_size: tuple[int, ...] = ()
+        self._frame_packer: FramePacker | None = None
         self.helper_threads = "normal"  # what start() could do: "batch" where the helpers are SCHED_BATCH
         self._started = False
 
@@ -215,11 +214,11 @@ class Agent:
 
     def _packer(self, image: np.ndarray) -> FramePacker:
         """The frame packer for this image size (sources keep one size; rebuilt if it changes)."""
-        size = image.shape[:2]
-        if self._packer_obj is None or size != self._packer_size:
-            self._packer_obj = FramePacker(self.settings.car, size[1], size[0], encoding=self.settings.encoding)
-            self._packer_size = size
-        return self._packer_obj
+        h, w = image.shape[:2]
+        p = self._frame_packer
+        if p is None or (p.meta.height, p.meta.width) != (h, w):
+            p = self._frame_packer = FramePacker(self.settings.car, w, h, encoding=self.settings.encoding)
+        return p
 
     def _session_time(self, f) -> float | None:
         """The game session time of a frame: the source's own stamp where it has one (the simulator's

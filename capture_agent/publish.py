@@ -12,11 +12,8 @@ import struct
 import threading
 from collections.abc import Callable
 
-import numpy as np
-
 from protocol import keys
-from protocol.frame_codec import encode_frame
-from protocol.messages import Command, FrameMeta, Telemetry
+from protocol.messages import Command, Telemetry
 from protocol.zenoh_config import ZenohSettings
 
 _TS = struct.Struct("<Q")
@@ -50,10 +47,6 @@ class AgentPublisher:
         self._lock = threading.Lock()  # zenoh publishers are thread-safe; this guards counters only
         self.frames = self.telemetry_count = self.raw_count = 0
         self.errors = 0
-
-    def frame(self, meta: FrameMeta, image: np.ndarray | bytes) -> None:
-        self._frame.put(encode_frame(meta, image))
-        self.frames += 1
 
     def frame_payload(self, payload: bytes) -> None:
         """Put a frame already encoded (``protocol.frame_codec``: ``encode_frame`` or a ``FramePacker``)."""

@@ -17,8 +17,8 @@ wait: the cost was the cold code path itself, which is why it is now as short as
 
 Readers use a sequence check instead of a lock (one producer): ``snapshot`` reads the frame
 count, copies the span, and keeps the copy only if the count did not move far enough meanwhile
-for the writer to reach a slot of the span — it fills the next slot only after bumping the count. There is one slot more than
-the capacity, so the slot being written is never part of a snapshot.
+for the writer to reach a slot of the span — it fills the next slot only after bumping the count.
+There is one slot more than the capacity, so the slot being written is never part of a snapshot.
 
 ``snapshot(C)`` returns copies of the last C committed frames in capture order, contiguous (no
 frame of the span missing), or None until C frames have arrived. One producer, any readers.

@@ -10,7 +10,6 @@ on disk for the next start.
 from __future__ import annotations
 
 import copy
-import logging
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
@@ -19,8 +18,6 @@ from torch import nn
 from inference_server.engine import warnings_as_log
 from inference_server.models.layers import VideoEncoder
 from inference_server.video_halves import HalfColumnSum, HalvesPlan, combine_halves
-
-log = logging.getLogger("deepracing.server")
 
 
 def compile_frozen(module: nn.Module, example: torch.Tensor) -> nn.Module:
@@ -49,6 +46,14 @@ def _bf16_batch(frames: torch.Tensor) -> torch.Tensor:
     return frames.to(torch.bfloat16, memory_format=torch.contiguous_format)  # the graphs' strides
 
 
+def _window_by_window(graph: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The batch-1 ``graph`` on each window of ``x``. The graph is bf16 already and the head's
+    autocast state would be a guard failure (a recompile); inference mode is thread-local, so a
+    worker thread needs its own."""
+    with torch.inference_mode(), torch.autocast(x.device.type, enabled=False):
+        return torch.cat([graph(x[i : i + 1]) for i in range(x.shape[0])])
+
+
 class WindowByWindow(nn.Module):
     """Stands in for the model's 3D branch: the compiled batch-1 graph ``current[0]`` on each window."""
 
@@ -57,10 +62,7 @@ class WindowByWindow(nn.Module):
         self._current = current
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        x = _bf16_batch(frames)
-        # the graph is bf16 already; the head's autocast state would be a guard failure (a recompile)
-        with torch.autocast(x.device.type, enabled=False):
-            return torch.cat([self._current[0](x[i : i + 1]) for i in range(x.shape[0])])
+        return _window_by_window(self._current[0], _bf16_batch(frames))
 
 
 class HalvesBranch(nn.Module):
@@ -83,22 +85,18 @@ class HalvesBranch(nn.Module):
             compile_frozen, HalfColumnSum(video, plan.right_input, plan.right_keep), example
         ).result()
         # the worker's own copy: one compiled graph called from two threads at once ran them in turn
-        # (2 windows: 20 ms instead of 10)
+        # (2 windows: 20.3 ms; with a copy each, 12.9 ms)
         self._whole_worker = self._pool.submit(compile_frozen, copy.deepcopy(video), example).result()
-
-    def _each(self, graph: nn.Module, x: torch.Tensor) -> torch.Tensor:
-        with torch.inference_mode(), torch.autocast(x.device.type, enabled=False):
-            return torch.cat([graph(x[i : i + 1]) for i in range(x.shape[0])])
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         x = _bf16_batch(frames)
         if x.shape[0] == 1:
-            right = self._pool.submit(self._each, self._right, x)
-            left = self._each(self._left, x)
+            right = self._pool.submit(_window_by_window, self._right, x)
+            left = _window_by_window(self._left, x)
             return combine_halves(self.video, left, right.result(), self.plan)
         k = (x.shape[0] + 1) // 2
-        rest = self._pool.submit(self._each, self._whole_worker, x[k:])
-        return torch.cat([self._each(self._whole, x[:k]), rest.result()])
+        rest = self._pool.submit(_window_by_window, self._whole_worker, x[k:])
+        return torch.cat([_window_by_window(self._whole, x[:k]), rest.result()])
 
     def cleanup(self) -> None:
         self._pool.shutdown(wait=False)

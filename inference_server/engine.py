@@ -152,7 +152,9 @@ class Engine:
         into its kernels: one compile per thread count."""
         from inference_server.compiled_3d import WindowByWindow, compile_frozen
 
-        video = self._video_branch()
+        self._video_branch()
+        model = copy.deepcopy(self.model).to(torch.bfloat16)  # autocast then has no weights to cast per call
+        video = model.video
         branches: dict[int, nn.Module] = {}
         current: list[nn.Module] = []
 
@@ -161,16 +163,16 @@ class Engine:
             if k not in branches:
                 log.info("compiling the 3D branch for %d thread(s) (≈ 5–25 s; cached on disk after)", k)
                 example = torch.zeros(self._window(), dtype=torch.bfloat16)
-                branches[k] = compile_frozen(copy.deepcopy(video).to(torch.bfloat16), example)
+                branches[k] = compile_frozen(copy.deepcopy(video), example)
             current[:] = [branches[k]]
 
         set_threads(torch.get_num_threads())
-        model = copy.deepcopy(self.model).to(torch.bfloat16)  # autocast then has no weights to cast per call
         model.video = WindowByWindow(current)
         return self._autocast_path("compile", model, set_threads=set_threads)
 
     def _halves(self) -> _Path:
-        """As ``compile``, with the 3D branch as two column halves on two cores (video_halves.py)."""
+        """As ``compile``, on two cores with one intra-op thread each (compiled_3d.HalvesBranch): one
+        window as two exact column halves (video_halves.py), a batch as two halves of the batch."""
         from inference_server.compiled_3d import HalvesBranch
         from inference_server.video_halves import plan_halves
 
@@ -178,12 +180,10 @@ class Engine:
         if (os.cpu_count() or 1) < 2:
             raise ValueError("two column halves need two cores")
         log.info("compiling the 3D branch as two column halves (≈ 10–40 s; cached on disk after)")
-        torch.set_num_threads(1)
+        torch.set_num_threads(1)  # inductor bakes the thread count in: each half's graph is single-threaded
         model = copy.deepcopy(self.model).to(torch.bfloat16)
         model.video = HalvesBranch(model.video, plan_halves(model.video, self.shape[1]), self._window())
-        return self._autocast_path(
-            "halves", model, set_threads=lambda k: torch.set_num_threads(1), threads=(1,), cleanup=[model.video]
-        )
+        return self._autocast_path("halves", model, threads=(1,), cleanup=[model.video])
 
     def _onnx(self) -> _Path:
         import onnxruntime as ort
