@@ -75,11 +75,14 @@ def pct(v, qs=(50, 99)) -> list[float]:
 def micro(n: int) -> dict:
     import cv2
 
+    from capture_agent.config import AgentSettings
     from capture_agent.resize import AreaResizer
     from capture_agent.ring import FrameRing
     from protocol.frame_codec import encode_frame
     from protocol.messages import FrameMeta
 
+    if threads := AgentSettings().resize_threads:  # resize with as many threads as the agent does
+        cv2.setNumThreads(threads)
     rng = np.random.default_rng(0)
     h, w = 720, 1280
     y, x = np.mgrid[0:h, 0:w]

@@ -1,18 +1,21 @@
 """Crop to a region of interest and shrink to the model input with area quality, fast.
 
-``cv2.resize(..., INTER_AREA)`` costs ≈ 3–4 ms for 1280×720 → 200×66 because the factors
-(6.4, 10.9) are not integers and OpenCV falls back to its generic area path. Area resampling
-by an *integer* factor, and bilinear resampling by *exactly* ½ (which is a 2×2 box mean), are
-fast paths. So the plan per axis is:
+``cv2.resize(..., INTER_AREA)`` costs ≈ 2 ms (one thread) for 1280×720 → 200×66 because the
+factors (6.4, 10.9) are not integers and OpenCV falls back to its generic area path. Area
+resampling averages each output pixel's f×f block of source pixels; the plan gets the same low-pass
+from fast paths:
 
-1. halve (exact 2-tap box) while the linear step that follows stays mild,
-2. a mild bilinear step (factor < 1.25) onto an integer multiple ``k`` of the target,
-3. an integer-factor k-box mean onto the target (a box blur sampled at each block's anchor:
-   bit-identical to INTER_AREA by an integer factor, whose generic path costs twice as much).
+1. halve (bilinear by exactly ½ is the exact 2×2 box mean, OpenCV's fastest shrink) while the
+   factor left on an axis is still ≥ 4,
+2. a box blur of odd width k per axis (OpenCV's running-sum blur, SIMD) with k chosen so that the
+   blur and the bilinear step after it spread a pixel as widely as an f-wide area block does
+   (equal variance: (k² − 1)/12 + 1/6 ≈ f²/12; for an odd integer f it is exactly INTER_AREA),
+3. bilinear sampling at the area blocks' centres onto the target.
 
-For 1280×720 → 200×66 that is 640×360 → 600×330 → 200×66: ≈ 0.5–0.9 ms instead of ≈ 3–4 ms,
-mean absolute difference from the exact INTER_AREA result ≈ 0.5 grey level (max ≈ 10) — see
-benchmarks/bench_agent.py, which measures both in the same run.
+For 1280×720 → 200×66 that is 640×360 → box 3×5 → 200×66: ≈ 0.4 ms on one core instead of ≈ 2 ms
+(the former halve → bilinear onto 600×330 → 3×5 block mean cost ≈ 0.7 ms, its bilinear step
+writing 600×330 pixels), mean absolute difference from the exact INTER_AREA result ≈ 0.6 grey
+levels (plain bilinear: 8–12) — benchmarks/bench_agent.py measures both in the same run.
 """
 
 from __future__ import annotations
@@ -21,12 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MAX_LINEAR_FACTOR = 1.25
-# Resize a frame larger than this in horizontal bands, one after the other, so that each band's
-# source rows and its intermediates stay in a core's L2 (4 MB here): a 1280×720 frame (2.7 MB) and
-# its intermediates (1.9 MB) did not fit, two bands do — p50 −18 %, p99 −20 % on fresh frames
-# paced at 60 Hz, the same pixels.
-BAND_BYTES = 1_500_000
+HALVE_WHILE_FACTOR = 6.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,46 +65,19 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _axis_plan(src: int, dst: int) -> tuple[int, int, int]:
-    """(halvings, intermediate size, integer factor k) for one axis; (0, 0, 0) = no fast plan.
-
-    Most halvings such that the bilinear step stays mild (≤ MAX_LINEAR_FACTOR) and the final
-    box is at least 2 wide (so the last stage still integrates, as area resampling does).
-    """
-    if src <= dst:
-        return 0, dst, 1
-    best: tuple[int, int, int] | None = None
-    n, size = 0, src
-    while size >= dst:
-        k = size // dst
-        if size / (dst * k) <= MAX_LINEAR_FACTOR and (k >= 2 or best is None):
-            best = (n, dst * k, k)
-        if size // 2 < 2 * dst:  # halving again would leave k < 2
-            break
-        n += 1
-        size //= 2
-    return best or (0, 0, 0)
-
-
-def _band_count(nbytes: int, src_h: int, dst_h: int, halvings: int, band_bytes: int) -> int:
-    """Fewest horizontal bands of at most ``band_bytes`` each that resize to exactly what the whole
-    frame does: each band's output rows, source rows and halved rows must be whole, so every stage
-    of the plan (2×2 box, bilinear, k-box) sees the same rows and weights as it would in one pass."""
-    need = -(-nbytes // band_bytes)
-    ok = [n for n in range(1, dst_h + 1) if dst_h % n == 0 and src_h % (n * 2**halvings) == 0]
-    return next((n for n in ok if n >= need), ok[-1])  # else as many as divide evenly (1 always does)
+def _box_width(factor: float) -> int:
+    """The odd box width nearest the shrink factor left after halving (a centred box needs odd)."""
+    return 2 * round((factor - 1) / 2) + 1
 
 
 class AreaResizer:
-    """Reusable plan for one (source ROI size → target size) pair; call it per frame."""
+    """Reusable plan for one (source ROI size → target size) pair; call it per frame.
 
-    def __init__(
-        self,
-        src_size: tuple[int, int],
-        dst_size: tuple[int, int],
-        method: str = "fast",
-        band_bytes: int | None = BAND_BYTES,
-    ):
+    It keeps its intermediate images between calls (one caller at a time): a fresh 0.7 MB array
+    per stage cost up to 0.2 ms of page faults on a 60 Hz capture loop, more than the blur itself.
+    """
+
+    def __init__(self, src_size: tuple[int, int], dst_size: tuple[int, int], method: str = "fast"):
         import cv2
 
         self._cv2 = cv2
@@ -114,25 +85,44 @@ class AreaResizer:
         if method not in ("fast", "area", "linear"):
             raise ValueError(f"resize method {method!r} is not fast, area or linear")
         (sw, sh), (dw, dh) = src_size, dst_size
-        self._nx, self._ix, self._kx = _axis_plan(sw, dw)
-        self._ny, self._iy, self._ky = _axis_plan(sh, dh)
-        self._generic = self._kx == 0 or self._ky == 0 or sw < dw or sh < dh
-        self._bands, self._band = 1, None
-        if method == "fast" and not self._generic and band_bytes:
-            self._bands = _band_count(sw * sh * 3, sh, dh, self._ny, band_bytes)
-            if self._bands > 1:
-                self._band = AreaResizer((sw, sh // self._bands), (dw, dh // self._bands), method, None)
+        fx, fy = sw / dw, sh / dh
+        # below 2× on an axis there is little to save, and a blur narrower than 3 cannot be centred
+        self._generic = min(fx, fy) < 2
+        self.halvings = 0
+        while min(fx, fy) >= HALVE_WHILE_FACTOR:
+            self.halvings, sw, sh = self.halvings + 1, sw // 2, sh // 2
+            fx, fy = fx / 2, fy / 2
+        self._halved = (sw, sh)
+        self.box = (_box_width(fx), _box_width(fy))
+        # target pixel x → its centre in the halved image, (x + ½)·a − ½ with a = the source's
+        # size / the target's / 2^n: a halved pixel i is the box of source pixels s·i … s·i + s − 1
+        # (s = 2^n; an odd size dropped its last ones), so the source size, not the halved one
+        s = 1 << self.halvings
+        ax, ay = src_size[0] / dw / s, src_size[1] / dh / s
+        self._to_halved = np.array([[ax, 0.0, 0.5 * ax - 0.5], [0.0, ay, 0.5 * ay - 0.5]])
+        self._buffers: dict[tuple[int, np.dtype], list[np.ndarray]] = {}
+
+    def _stage_buffers(self, image: np.ndarray) -> list[np.ndarray]:
+        """The halved images, then the blurred one, for this image's channels and type."""
+        key = (image.shape[2] if image.ndim == 3 else 0, image.dtype)
+        bufs = self._buffers.get(key)
+        if bufs is None:
+            (w, h), tail = self.src_size, image.shape[2:]
+            bufs = []
+            for _ in range(self.halvings):
+                w, h = w // 2, h // 2
+                bufs.append(np.empty((h, w, *tail), image.dtype))
+            bufs.append(np.empty((h, w, *tail), image.dtype))
+            self._buffers[key] = bufs
+        return bufs
 
     def describe(self) -> str:
         if self.method != "fast":
             return f"cv2 INTER_{self.method.upper()} {self.src_size} → {self.dst_size}"
         if self._generic:
-            return f"cv2 INTER_AREA {self.src_size} → {self.dst_size} (no fast plan)"
-        return (
-            f"halve x{self._nx}/y{self._ny}, bilinear → {self._ix}x{self._iy}, "
-            f"area ÷{self._kx}x{self._ky} → {self.dst_size[0]}x{self.dst_size[1]}"
-            + (f", in {self._bands} bands" if self._bands > 1 else "")
-        )
+            return f"cv2 INTER_AREA {self.src_size} → {self.dst_size} (under 2×: no fast plan)"
+        (hw, hh), (dw, dh) = self._halved, self.dst_size
+        return f"halve ×{self.halvings} → {hw}x{hh}, box {self.box[0]}x{self.box[1]}, bilinear → {dw}x{dh}"
 
     def __call__(self, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         cv2 = self._cv2
@@ -144,37 +134,23 @@ class AreaResizer:
             return out
         if self.method == "linear":
             return cv2.resize(image, (dw, dh), dst=out, interpolation=cv2.INTER_LINEAR)
-        if self.method == "area" or self._generic:
+        if self.method == "area" or self._generic or (image.shape[1], image.shape[0]) != self.src_size:
             return cv2.resize(image, (dw, dh), dst=out, interpolation=cv2.INTER_AREA)
-        if self._band is not None and image.shape[0] == self.src_size[1] and image.shape[1] == self.src_size[0]:
-            if out is None:
-                out = np.empty((dh, dw, *image.shape[2:]), image.dtype)
-            bh, oh = image.shape[0] // self._bands, dh // self._bands
-            for b in range(self._bands):
-                self._band(image[b * bh : (b + 1) * bh], out[b * oh : (b + 1) * oh])
-            return out
-        img = image
-        nx, ny = self._nx, self._ny
-        while nx or ny:
-            fx, fy = (0.5 if nx else 1.0), (0.5 if ny else 1.0)
-            w = img.shape[1] // 2 if nx else img.shape[1]
-            h = img.shape[0] // 2 if ny else img.shape[0]
-            if (img.shape[1] % 2 and nx) or (img.shape[0] % 2 and ny):  # odd size: drop the last column/row
-                img = img[: h * 2 if ny else img.shape[0], : w * 2 if nx else img.shape[1]]
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR, fx=fx, fy=fy)
-            nx, ny = max(0, nx - 1), max(0, ny - 1)
-        if img.shape[1] != self._ix or img.shape[0] != self._iy:
-            img = cv2.resize(img, (self._ix, self._iy), interpolation=cv2.INTER_LINEAR)
-        # the k-box mean: a box blur sampled at every box's anchor gives exactly the mean of each
-        # kx×ky block (bit-identical to INTER_AREA by an integer factor) in about half the time —
-        # OpenCV's integer-factor area path has SIMD only for ÷2, its running-sum blur has it always
-        kx, ky = self._kx, self._ky
-        box = cv2.blur(img, (kx, ky)) if kx > 1 or ky > 1 else img
-        res = box[ky // 2 :: ky, kx // 2 :: kx]
-        if out is None:
-            return np.ascontiguousarray(res)
-        np.copyto(out, res)
-        return out
+        img, *stages = image, *self._stage_buffers(image)
+        for half in stages[:-1]:  # an odd size drops its last column/row: an exact 2×2 box
+            h, w = half.shape[:2]
+            cv2.resize(img[: 2 * h, : 2 * w], (w, h), dst=half, fx=0.5, fy=0.5, interpolation=cv2.INTER_LINEAR)
+            img = half
+        if self.box != (1, 1):
+            img = cv2.blur(img, self.box, dst=stages[-1])
+        return cv2.warpAffine(
+            img,
+            self._to_halved,
+            (dw, dh),
+            dst=out,
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
 
 
 class FrameProcessor:

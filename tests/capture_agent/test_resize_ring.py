@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from capture_agent.resize import AreaResizer, FrameProcessor, Roi, _axis_plan, parse_size
+from capture_agent.resize import AreaResizer, FrameProcessor, Roi, parse_size
 from capture_agent.ring import FrameRing
 
 
@@ -24,24 +24,50 @@ def _scene(h: int = 720, w: int = 1280) -> np.ndarray:
     return np.clip(img.astype(int) + rng.integers(-20, 20, img.shape), 0, 255).astype(np.uint8)
 
 
-@pytest.mark.parametrize("src", [(1280, 720), (1920, 1080), (800, 600), (640, 360), (250, 90)])
+@pytest.mark.parametrize(
+    "src", [(1280, 720), (1920, 1080), (800, 600), (640, 360), (250, 90), (1279, 719), (2560, 1440)]
+)
 def test_fast_resize_matches_inter_area(src) -> None:
     img = _scene(src[1], src[0])
     fast = AreaResizer(src, (200, 66))(img)
     ref = cv2.resize(img, (200, 66), interpolation=cv2.INTER_AREA)
     d = np.abs(fast.astype(int) - ref.astype(int))
     assert fast.shape == (66, 200, 3) and fast.dtype == np.uint8
-    assert d.mean() < (0.6 if src == (1280, 720) else 2.0), d.mean()
+    assert d.mean() < (0.75 if src in ((1280, 720), (1279, 719)) else 1.0), d.mean()
     assert d.max() < 32
     lin = cv2.resize(img, (200, 66), interpolation=cv2.INTER_LINEAR)
     if src[0] >= 800:  # a plain bilinear shrink aliases: the fast path must be far closer to area
-        assert d.mean() < 0.2 * np.abs(lin.astype(int) - ref.astype(int)).mean()
+        assert d.mean() < 0.1 * np.abs(lin.astype(int) - ref.astype(int)).mean()
 
 
 def test_plan_for_the_paper_size_uses_fast_paths() -> None:
-    assert _axis_plan(1280, 200) == (1, 600, 3)
-    assert _axis_plan(720, 66) == (1, 330, 5)
-    assert "area ÷3x5" in AreaResizer((1280, 720), (200, 66)).describe()
+    r = AreaResizer((1280, 720), (200, 66))
+    assert (r.halvings, r.box) == (1, (3, 5))
+    assert r.describe() == "halve ×1 → 640x360, box 3x5, bilinear → 200x66"
+    assert "no fast plan" in AreaResizer((250, 90), (200, 66)).describe()
+
+
+@pytest.mark.parametrize("factor", [(3, 5), (2, 2), (6, 6), (5, 3), (18, 6)])
+def test_odd_integer_factors_are_inter_area(factor) -> None:
+    """Where each area block is a whole, centred box (an odd factor, or a halving), the plan is
+    INTER_AREA itself, to the rounding of its stages."""
+    img = _scene()
+    src = (50 * factor[0], 30 * factor[1])
+    small = cv2.resize(img, src, interpolation=cv2.INTER_LINEAR)
+    want = cv2.resize(small, (50, 30), interpolation=cv2.INTER_AREA)
+    r = AreaResizer(src, (50, 30))
+    assert np.abs(r(small).astype(int) - want.astype(int)).max() <= 1, r.describe()
+
+
+def test_resize_writes_into_out_and_follows_the_image_size() -> None:
+    img = _scene()
+    r = AreaResizer((1280, 720), (200, 66))
+    out = np.zeros((66, 200, 3), np.uint8)
+    assert r(img, out) is out and np.array_equal(out, r(img))
+    # an image of another size than planned still comes out right (plain INTER_AREA)
+    crop = img[:, :1000]
+    want = cv2.resize(crop, (200, 66), interpolation=cv2.INTER_AREA)
+    assert np.array_equal(r(crop), want)
 
 
 def test_processor_crops_and_swaps_bgr() -> None:
@@ -156,37 +182,3 @@ def test_ring_snapshots_stay_whole_under_a_zero_copy_writer() -> None:
     finally:
         stop.set()
         t.join()
-
-
-def test_box_stage_equals_opencv_integer_area() -> None:
-    """The last stage (a box blur sampled at each block's anchor) is INTER_AREA by an integer factor:
-    the 1280×720 plan gives what halve → bilinear → cv2 INTER_AREA ÷3×5 gives."""
-    img = _scene()
-    half = cv2.resize(img, (640, 360), interpolation=cv2.INTER_LINEAR, fx=0.5, fy=0.5)
-    mid = cv2.resize(half, (600, 330), interpolation=cv2.INTER_LINEAR)
-    ref = cv2.resize(mid, (200, 66), interpolation=cv2.INTER_AREA)
-    r = AreaResizer((1280, 720), (200, 66))
-    assert np.abs(r(img).astype(int) - ref.astype(int)).max() <= 1
-    out = np.zeros((66, 200, 3), np.uint8)
-    assert r(img, out) is out and np.array_equal(out, r(img))
-    for k in ((1, 1), (2, 3), (3, 2)):  # even and odd boxes, and none
-        src = cv2.resize(img, (50 * k[0], 30 * k[1]), interpolation=cv2.INTER_LINEAR)
-        box = AreaResizer((50 * k[0], 30 * k[1]), (50, 30))
-        assert (box._nx, box._ny, box._kx, box._ky) == (0, 0, *k), box.describe()
-        want = cv2.resize(src, (50, 30), interpolation=cv2.INTER_AREA)
-        assert np.abs(box(src).astype(int) - want.astype(int)).max() <= 1, k
-
-
-@pytest.mark.parametrize("src", [(1280, 720), (1920, 1080), (2560, 1440), (800, 600)])
-def test_banded_resize_is_the_one_pass_resize(src) -> None:
-    """Large frames are resized in horizontal bands (cache-sized); the pixels must not change."""
-    img = _scene(src[1], src[0])
-    banded, whole = AreaResizer(src, (200, 66)), AreaResizer(src, (200, 66), band_bytes=None)
-    if src[0] * src[1] * 3 > 1_500_000 and src != (800, 600):
-        assert banded._bands > 1 and "bands" in banded.describe()
-    out = np.zeros((66, 200, 3), np.uint8)
-    assert banded(img, out) is out
-    assert np.array_equal(out, whole(img))
-    assert np.array_equal(banded(img), whole(img))
-    # a crop of another size goes through its own plan, not the bands of the full frame
-    assert banded(img[:, : src[0] // 2 * 2 - 2]).shape == (66, 200, 3)
