@@ -275,6 +275,7 @@ def end_to_end(seconds: float, source: str, width: int, height: int, priority: s
         "subscriber_frame_age_ms": [v / 1e6 for v in pct(ages, (50, 99))] if ages else None,
         "sync_slope": final["sync_slope"],
         "sync_residual_p99_ms": final["sync_residual_p99_ms"],
+        "sync_steps": final.get("sync_steps", 0),
     }
 
 
@@ -348,7 +349,10 @@ def main() -> int:
         a = r2["subscriber_frame_age_ms"]
         print(f"frame age at the Zenoh subscriber: p50 {a[0]:.3f} ms  p99 {a[1]:.3f} ms")
     if r2["sync_slope"] is not None:
-        print(f"clock sync: slope {r2['sync_slope']:.7f}, residual p99 {r2['sync_residual_p99_ms']:.3f} ms")
+        print(
+            f"clock sync: slope {r2['sync_slope']:.7f}, residual p99 {r2['sync_residual_p99_ms']:.3f} ms, "
+            f"{r2['sync_steps']} step(s) of the game clock absorbed"
+        )
     if args.json:
         args.json.write_text(json.dumps({"micro": m, "end_to_end": r2}, indent=2))
     return 0

@@ -272,6 +272,7 @@ class Agent:
             "deadman_trips": self.applier.trips if self.applier else 0,
             "sync_slope": rep.slope if rep else None,
             "sync_residual_p99_ms": rep.residual_ms.get("p99") if rep else None,
+            "sync_steps": rep.steps if rep else 0,
             "capture_to_publish_ms": self.capture_to_publish.percentiles_ms(),
             "ring_insert_ms": self.insert_ns.percentiles_ms(),
         }

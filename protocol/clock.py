@@ -15,6 +15,13 @@ whole session. Here the same regression runs online over a sliding window, made 
 * **a new session** — a changed ``session_uid`` resets at once; a jump in session time (restart,
   pause, flashback) resets once ``confirm`` consecutive samples agree on the new offset, so a
   single wild sample is rejected instead.
+* **a hitch** — a game (or the simulator) that stalls and does not catch up loses wall time: its
+  session time steps back by tens of ms, too little for a jump. A fit over the window would keep
+  the old offset while the old samples are the majority, then blend both (seen: slope 0.989,
+  residuals of 60 ms after a 10-minute simulator run). Once ``step_confirm`` consecutive samples sit
+  off the line on the same side by more than ``step_k`` noise scales (at least ``step_min_s``) and
+  agree with each other, the older samples are shifted by that step: the offset follows at once and
+  the slope keeps its long window.
 
 ``add`` runs on the telemetry thread and ``estimate`` on the capture thread: the fitted line is
 one immutable tuple swapped atomically, so readers never lock.
@@ -39,6 +46,7 @@ class _Line:
     b: float  # slope (session s per agent s)
     n: int
     inliers: int
+    noise: float = 0.0  # scaled MAD of the inliers' residuals (s)
 
 
 @dataclass(frozen=True)
@@ -58,6 +66,7 @@ class ClockReport:
     resets: int = 0
     rejected: int = 0
     duplicates: int = 0
+    steps: int = 0  # offset steps (hitches) absorbed
 
     def as_dict(self) -> dict:
         return {
@@ -74,6 +83,7 @@ class ClockReport:
             "resets": self.resets,
             "rejected": self.rejected,
             "duplicates": self.duplicates,
+            "steps": self.steps,
         }
 
 
@@ -132,17 +142,22 @@ class ClockSync:
         mode: Literal["robust", "envelope"] = "robust",
         envelope_quantile: float = 0.9,
         min_span_s: float = 2.0,
+        step_confirm: int = 12,
+        step_k: float = 8.0,
+        step_min_s: float = 0.004,
     ):
         if mode not in ("robust", "envelope"):
             raise ValueError(f"mode {mode!r} is not 'robust' or 'envelope'")
         self.window_s, self.max_points, self.refit_every = window_s, max_points, refit_every
         self.mad_k, self.jump_s, self.confirm, self.mode = mad_k, jump_s, confirm, mode
         self.envelope_quantile, self.min_span_s = envelope_quantile, min_span_s
+        self.step_confirm, self.step_k, self.step_min_s = step_confirm, step_k, step_min_s
         self._x = np.zeros(max_points, np.int64)  # agent ns
         self._y = np.zeros(max_points, np.float64)  # session s
         self.resets = 0
         self.rejected = 0
         self.duplicates = 0
+        self.steps = 0
         self._clear()
         self.resets = 0
 
@@ -153,6 +168,7 @@ class ClockSync:
         self._line: _Line | None = None
         self._last: tuple[int, float] | None = None
         self._pending: list[tuple[int, float]] = []
+        self._off_line: list[float] = []  # residuals of the latest samples, all off the line on one side
         self.session_uid: int | None = None
         self.resets += 1
 
@@ -178,7 +194,35 @@ class ClockSync:
             return self._maybe_jump(agent_time_ns, session_time_s, session_uid)
         self._pending.clear()
         self._append(agent_time_ns, session_time_s)
+        if predicted is not None:
+            self._watch_for_step(session_time_s - predicted)
         return True
+
+    def _watch_for_step(self, residual: float) -> None:
+        """Track the run of latest samples off the line on one side; a long enough run that agrees on
+        its offset is a step (module doc): shift the samples before it by that much and refit."""
+        line = self._line
+        noise = line.noise if line is not None else 0.0
+        if abs(residual) <= max(self.step_k * noise, self.step_min_s):
+            self._off_line.clear()
+            return
+        run = self._off_line
+        if run and (run[0] > 0) != (residual > 0):
+            run.clear()
+        run.append(residual)
+        if len(run) < self.step_confirm:
+            return
+        if max(run) - min(run) > max(4 * noise, self.step_min_s / 2):
+            del run[0]  # delays that vary (a stall's backlog), not one new offset
+            return
+        step = float(np.median(run))
+        recent = [(self._head - 1 - i) % self.max_points for i in range(len(run))]
+        keep = self._y[recent].copy()
+        self._y += step
+        self._y[recent] = keep
+        run.clear()
+        self.steps += 1
+        self._fit()
 
     def _predict(self, agent_time_ns: int) -> float | None:
         line = self._line
@@ -243,10 +287,11 @@ class ClockSync:
         ref = int(x_ns[0])
         x = (x_ns - ref) / _NS
         a, b, mask = robust_fit(x, y, self.mad_k)
+        r = y[mask] - (a + b * x[mask])
+        noise = float(np.median(np.abs(r - np.median(r)))) * _MAD_SCALE if r.size else 0.0
         if self.mode == "envelope":
-            r = y[mask] - (a + b * x[mask])
             a += float(np.quantile(r, self.envelope_quantile))
-        self._line = _Line(ref, a, b, int(x.size), int(mask.sum()))
+        self._line = _Line(ref, a, b, int(x.size), int(mask.sum()), noise)
 
     # ---- reading ----
     def estimate(self, agent_time_ns: int) -> float | None:
@@ -293,4 +338,5 @@ class ClockSync:
             resets=self.resets,
             rejected=self.rejected,
             duplicates=self.duplicates,
+            steps=self.steps,
         )

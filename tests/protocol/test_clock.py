@@ -49,6 +49,7 @@ def test_fit_recovers_slope_and_offset(seed, slope, offset, loss, outliers) -> N
     assert rep is not None
     assert abs(rep.slope - slope) < 1e-4
     assert rep.inlier_residual_ms["p99"] < 1.0
+    assert rep.steps == 0  # delayed packets, however many, are not a step of the game clock
     # estimate at receive time ≈ the true session time then, less the typical network delay
     recv, _, truth = data[len(data) // 2]
     assert abs(sync.estimate(recv) - truth) < 1e-3
@@ -116,6 +117,54 @@ def test_window_follows_drift() -> None:
         s += (1 / 60) * (1.0 if t < 20 * NS else 0.999)
         sync.add(t, s, 1)
     assert sync.report().slope == pytest.approx(0.999, abs=1e-5)
+    assert sync.steps == 0  # a drift is followed by the window, not taken for steps
+
+
+def _hitched(step_s: float, at_s: float, seconds: float, slope: float = 1.00002):
+    """A 60 Hz game whose clock loses ``step_s`` at ``at_s`` (a stall it never catches up)."""
+    rng = np.random.default_rng(3)
+    out = []
+    for k in range(int(seconds * 60)):
+        t = k / 60
+        session = 200.0 + slope * t - (step_s if t >= at_s else 0.0)
+        recv = 10 * NS + int((t + 60e-6 + rng.exponential(150e-6)) * NS)
+        out.append((recv, session, 200.0 + slope * t - (step_s if t >= at_s else 0.0)))
+    return out
+
+
+def test_a_hitch_is_followed_at_once_and_the_slope_keeps_its_window() -> None:
+    data = _hitched(0.040, 15.0, 30.0)
+    sync, blind = ClockSync(), ClockSync(step_confirm=10**9)
+    errors, blind_errors = [], []
+    for recv, session, truth in data:
+        sync.add(recv, session, 1)
+        blind.add(recv, session, 1)
+        if recv > 10 * NS + int(15.5 * NS):  # from half a second after the hitch
+            errors.append(abs(sync.estimate(recv) - truth))
+            if recv < 10 * NS + int(17.5 * NS):
+                blind_errors.append(abs(blind.estimate(recv) - truth))
+    assert sync.steps == 1
+    assert np.percentile(errors, 99) < 1e-3 and max(errors) < 2e-3  # the errors are the packets' delays
+    assert np.median(blind_errors) > 0.03  # the plain window fit keeps the old offset for seconds
+    assert sync.report().slope == pytest.approx(1.00002, abs=2e-6)
+
+
+def test_a_stall_backlog_is_not_a_step() -> None:
+    """The agent stalls 150 ms: the game's datagrams of that time arrive together after it, each
+    delayed by a different amount; the game clock did not step."""
+    data = []
+    for recv, session, truth in _hitched(0.0, 0.0, 20.0):
+        t = (recv - 10 * NS) / NS
+        if 10.0 <= t < 10.15:
+            recv = 10 * NS + int(10.15 * NS) + int((t - 10.0) * 1e6)  # delivered in a burst, µs apart
+        data.append((recv, session, truth))
+    data.sort()
+    sync = ClockSync()
+    for recv, session, _ in data:
+        sync.add(recv, session, 1)
+    assert sync.steps == 0
+    recv, _, truth = data[-1]
+    assert abs(sync.estimate(recv) - truth) < 1e-3
 
 
 @settings(max_examples=30, deadline=None)
