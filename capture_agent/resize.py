@@ -88,11 +88,11 @@ class AreaResizer:
         fx, fy = sw / dw, sh / dh
         # below 2× on an axis there is little to save, and a blur narrower than 3 cannot be centred
         self._generic = min(fx, fy) < 2
-        self.halvings = 0
+        self._halved_sizes: list[tuple[int, int]] = []  # (w, h) after each halving
         while min(fx, fy) >= HALVE_WHILE_FACTOR:
-            self.halvings, sw, sh = self.halvings + 1, sw // 2, sh // 2
-            fx, fy = fx / 2, fy / 2
-        self._halved = (sw, sh)
+            sw, sh, fx, fy = sw // 2, sh // 2, fx / 2, fy / 2
+            self._halved_sizes.append((sw, sh))
+        self.halvings, self._halved = len(self._halved_sizes), (sw, sh)
         self.box = (_box_width(fx), _box_width(fy))
         # target pixel x → its centre in the halved image, (x + ½)·a − ½ with a = the source's
         # size / the target's / 2^n: a halved pixel i is the box of source pixels s·i … s·i + s − 1
@@ -107,12 +107,8 @@ class AreaResizer:
         key = (image.shape[2] if image.ndim == 3 else 0, image.dtype)
         bufs = self._buffers.get(key)
         if bufs is None:
-            (w, h), tail = self.src_size, image.shape[2:]
-            bufs = []
-            for _ in range(self.halvings):
-                w, h = w // 2, h // 2
-                bufs.append(np.empty((h, w, *tail), image.dtype))
-            bufs.append(np.empty((h, w, *tail), image.dtype))
+            sizes = [*self._halved_sizes, self._halved]
+            bufs = [np.empty((h, w, *image.shape[2:]), image.dtype) for w, h in sizes]
             self._buffers[key] = bufs
         return bufs
 
@@ -136,7 +132,8 @@ class AreaResizer:
             return cv2.resize(image, (dw, dh), dst=out, interpolation=cv2.INTER_LINEAR)
         if self.method == "area" or self._generic or (image.shape[1], image.shape[0]) != self.src_size:
             return cv2.resize(image, (dw, dh), dst=out, interpolation=cv2.INTER_AREA)
-        img, *stages = image, *self._stage_buffers(image)
+        stages = self._stage_buffers(image)
+        img = image
         for half in stages[:-1]:  # an odd size drops its last column/row: an exact 2×2 box
             h, w = half.shape[:2]
             cv2.resize(img[: 2 * h, : 2 * w], (w, h), dst=half, fx=0.5, fy=0.5, interpolation=cv2.INTER_LINEAR)

@@ -60,26 +60,30 @@ def test_server_process_becomes_ready_serves_http_and_exits_cleanly_on_sigint(tm
     ckpt = tmp_path / "m.pt"
     save_checkpoint(ckpt, small_model("bezier_no3d"))
     zport, hport = free_port(), free_port()
-    proc = subprocess.Popen(
-        [
-            *CLI,
-            "--checkpoint",
-            str(ckpt),
-            "--accel",
-            "eager",
-            "--listen",
-            f"tcp/127.0.0.1:{zport}",
-            "--http-port",
-            str(hport),
-            "--name",
-            "cli",
-            "--status-interval",
-            "0.5",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    log = tmp_path / "server.log"
+    # the output goes to a file, not a pipe: a pipe's end inherited by any other process (a worker
+    # started meanwhile by an earlier test's library) would keep communicate() waiting after exit
+    with log.open("w") as sink:
+        proc = subprocess.Popen(
+            [
+                *CLI,
+                "--checkpoint",
+                str(ckpt),
+                "--accel",
+                "eager",
+                "--listen",
+                f"tcp/127.0.0.1:{zport}",
+                "--http-port",
+                str(hport),
+                "--name",
+                "cli",
+                "--status-interval",
+                "0.5",
+            ],
+            stdout=sink,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
     try:
         session = client_session(zport)
         try:
@@ -92,9 +96,18 @@ def test_server_process_becomes_ready_serves_http_and_exits_cleanly_on_sigint(tm
             session.close()
         time.sleep(0.6)
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=20)
+        t_sigint = time.monotonic()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+            raise AssertionError("no exit 30 s after SIGINT:\n" + log.read_text()) from None
+        took = time.monotonic() - t_sigint
     finally:
         if proc.poll() is None:
             proc.kill()
+    out = log.read_text()
     assert proc.returncode == 0, out
     assert "ready" in out and "pred/s" in out and "Traceback" not in out
+    assert took < 10, f"{took:.1f} s from SIGINT to exit:\n{out}"
