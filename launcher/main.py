@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from protocol.errors import UsageError
@@ -57,7 +58,20 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def honour_sigint() -> None:
+    """Make SIGINT stop this process even if it started with SIGINT ignored.
+
+    A non-interactive shell starts a background job (``deepracing server &`` in a script, a CI
+    runner) with SIGINT ignored, and Python then never raises KeyboardInterrupt. The demo stops its
+    roles with SIGINT, and so do the tests: such a server printed its status for 30 s after one.
+    """
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # the program itself, not a call from Python (which keeps its own handlers)
+        honour_sigint()
     argv = sys.argv[1:] if argv is None else argv
     first = next((a for a in argv if not a.startswith("-")), None)
     only = COMMANDS.get(first) if first else None

@@ -61,8 +61,7 @@ def test_server_process_becomes_ready_serves_http_and_exits_cleanly_on_sigint(tm
     save_checkpoint(ckpt, small_model("bezier_no3d"))
     zport, hport = free_port(), free_port()
     log = tmp_path / "server.log"
-    # the output goes to a file, not a pipe: a pipe's end inherited by any other process (a worker
-    # started meanwhile by an earlier test's library) would keep communicate() waiting after exit
+    # the output goes to a file, so that a server that does not exit still shows what it printed
     with log.open("w") as sink:
         proc = subprocess.Popen(
             [
@@ -83,6 +82,9 @@ def test_server_process_becomes_ready_serves_http_and_exits_cleanly_on_sigint(tm
             stdout=sink,
             stderr=subprocess.STDOUT,
             text=True,
+            # as a non-interactive shell starts a background job: SIGINT ignored (launcher.main
+            # restores it; without that this server printed its status for 30 s after the SIGINT)
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
         )
     try:
         session = client_session(zport)
