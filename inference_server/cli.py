@@ -6,13 +6,10 @@ Imports torch/zenoh/uvicorn only inside ``_run`` so ``deepracing --help`` stays 
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import logging
 import signal
 import sys
 from pathlib import Path
-
-TEARDOWN_TIMEOUT_S = 10.0
 
 
 def register(subparsers) -> None:
@@ -129,6 +126,4 @@ def _run(args: argparse.Namespace) -> int:
         pass
     finally:
         service.stop()
-        # from here only the interpreter's own teardown is left: should it hang, show where and exit
-        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT_S, exit=True)
     return 0

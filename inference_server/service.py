@@ -7,12 +7,9 @@ would answer its first frames seconds late.
 
 from __future__ import annotations
 
-import faulthandler
 import logging
-import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 from inference_server.config import ServerSettings, default_checkpoint
@@ -22,27 +19,6 @@ from inference_server.models.base import DrivingModel
 from inference_server.pipeline import Pipeline
 
 log = logging.getLogger("deepracing.server")
-
-STOP_STEP_TIMEOUT_S = 8.0  # above the 5 s joins inside the node's and the HTTP thread's own stop
-
-
-def _bounded(what: str, step: Callable[[], object], timeout_s: float = STOP_STEP_TIMEOUT_S) -> None:
-    """One shutdown step on a daemon thread: one that fails is logged, one that hangs is logged with
-    every thread's stack and left behind, so that stopping always finishes (a rare hang on SIGINT
-    was seen once in CI, with nothing to show where)."""
-
-    def run() -> None:
-        try:
-            step()
-        except Exception as exc:
-            log.error("stopping: %s failed: %r", what, exc)
-
-    t = threading.Thread(target=run, name=f"deepracing-stop-{what}", daemon=True)
-    t.start()
-    t.join(timeout_s)
-    if t.is_alive():
-        log.error("stopping: %s did not finish in %.0f s; going on without it", what, timeout_s)
-        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
 
 
 def load_model(path: Path) -> DrivingModel:
@@ -133,11 +109,11 @@ class InferenceService:
         self._stop.set()
         self.ready = False
         if self.node:
-            _bounded("zenoh node", self.node.stop)
+            self.node.stop()
         if self.http:
-            _bounded("http", self.http.stop)
+            self.http.stop()
         if self._owns_session and self.session is not None:
-            _bounded("zenoh session", self.session.close)
+            self.session.close()
         self.session = None
 
 
