@@ -139,20 +139,6 @@ class Agent:
         self._started = True
         return self
 
-    def _warm_up(self) -> None:
-        """Pay first-call costs (cv2 import and kernels, pydantic, codec) before the first real frame."""
-        import cv2
-
-        from protocol.frame_codec import encode_frame
-
-        w, h = self.settings.size
-        big = np.zeros((720, 1280, 3), np.uint8)
-        for method in (cv2.INTER_LINEAR, cv2.INTER_AREA):
-            cv2.resize(big, (w, h), interpolation=method)
-        small = np.zeros((h, w, 3), np.uint8)
-        cv2.imencode(".jpg", small)
-        encode_frame(FrameMeta(frame_id=0, capture_time_ns=0, width=w, height=h), small)
-
     def _on_command(self, cmd: Command, t: int) -> None:
         if cmd.car_id != self.settings.car:
             return

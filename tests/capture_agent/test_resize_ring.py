@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections.abc import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -114,23 +116,38 @@ def test_ring_snapshot_is_last_c_in_order_across_wraparound() -> None:
         ring.snapshot(6)
 
 
-def test_ring_snapshots_stay_contiguous_under_a_concurrent_writer() -> None:
-    ring = FrameRing(8, (66, 200, 3))
+@contextlib.contextmanager
+def _writing(ring: FrameRing, write: Callable[[int], None], first: int) -> Iterator[Callable[[], int]]:
+    """``write(i)`` for i = 0, 1, … on a thread (at most 200,000 frames) while the block reads, from
+    the moment the ring holds ``first`` frames; yields how many frames were written so far."""
     stop = threading.Event()
     n = {"i": 0}
 
     def writer() -> None:
-        img = np.zeros((66, 200, 3), np.uint8)
         while not stop.is_set() and n["i"] < 200_000:
-            img[...] = n["i"] % 256
-            ring.insert(img, n["i"], n["i"])
+            write(n["i"])
             n["i"] += 1
 
     t = threading.Thread(target=writer)
     t.start()
     try:
-        while ring.total < 4 and t.is_alive():
+        while ring.total < first and t.is_alive():
             pass
+        yield lambda: n["i"]
+    finally:
+        stop.set()
+        t.join()
+
+
+def test_ring_snapshots_stay_contiguous_under_a_concurrent_writer() -> None:
+    ring = FrameRing(8, (66, 200, 3))
+    img = np.zeros((66, 200, 3), np.uint8)
+
+    def write(i: int) -> None:
+        img[...] = i % 256
+        ring.insert(img, i, i)
+
+    with _writing(ring, write, 4):
         checked = 0
         for _ in range(3000):
             s = ring.snapshot(4)
@@ -141,31 +158,19 @@ def test_ring_snapshots_stay_contiguous_under_a_concurrent_writer() -> None:
             assert all(int(s.images[k, -1, -1, -1]) == s.frame_ids[k] % 256 for k in range(4))
             checked += 1
         assert checked > 100
-    finally:
-        stop.set()
-        t.join()
 
 
 def test_ring_snapshots_stay_whole_under_a_zero_copy_writer() -> None:
     """The agent's way in: the writer resizes straight into the reserved slot (cv2 releases the GIL,
     so pixels land while a reader copies) and commits; no snapshot may hold a half-written frame."""
     ring = FrameRing(6, (66, 200, 3))
-    stop = threading.Event()
-    n = {"i": 0}
     bigs = [np.full((132, 400, 3), v, np.uint8) for v in range(256)]
 
-    def writer() -> None:
-        while not stop.is_set() and n["i"] < 200_000:
-            i = n["i"]
-            cv2.resize(bigs[i % 256], (200, 66), dst=ring.reserve(), interpolation=cv2.INTER_AREA)
-            ring.commit(i, 1000 + i, i / 60)
-            n["i"] += 1
+    def write(i: int) -> None:
+        cv2.resize(bigs[i % 256], (200, 66), dst=ring.reserve(), interpolation=cv2.INTER_AREA)
+        ring.commit(i, 1000 + i, i / 60)
 
-    t = threading.Thread(target=writer)
-    t.start()
-    try:
-        while ring.total < 6 and t.is_alive():
-            pass
+    with _writing(ring, write, 6) as written:
         checked = 0
         for k in range(3000):
             s = ring.snapshot(6 if k % 2 else 3)
@@ -178,7 +183,4 @@ def test_ring_snapshots_stay_whole_under_a_zero_copy_writer() -> None:
             checked += 1
             latest = ring.latest()
             assert latest is not None and latest[0].min() == latest[0].max() == latest[1] % 256
-        assert checked == 3000 and n["i"] > 6
-    finally:
-        stop.set()
-        t.join()
+        assert checked == 3000 and written() > 6
