@@ -104,16 +104,30 @@ def _lsq(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return float(my - b * mx), b
 
 
+def _robust_start(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """A first line that outliers cannot drag: the median slope of the pairs (i, i + n/2) of the
+    sorted x, then the median offset. Least squares as the start let one outlier at the end of a
+    short window pull the line so far that its own residual stayed within 4 MADs of the others'."""
+    h = x.size // 2
+    dx = x[h : 2 * h] - x[:h]
+    ok = dx > 0
+    if not ok.any():
+        return _lsq(x, y)
+    b = float(np.median((y[h : 2 * h] - y[:h])[ok] / dx[ok]))
+    return float(np.median(y - b * x)), b
+
+
 def robust_fit(
     x: np.ndarray, y: np.ndarray, mad_k: float = 4.0, floor_s: float = 50e-6, iterations: int = 3
 ) -> tuple[float, float, np.ndarray]:
-    """Least squares with iterative rejection of residuals beyond ``mad_k`` scaled MADs.
+    """Least squares with iterative rejection of residuals beyond ``mad_k`` scaled MADs, from a
+    robust first line (``x`` in increasing order, as a window is: pairs that are not are skipped).
 
     Returns (a, b, inlier mask). ``floor_s`` keeps an almost noiseless series from rejecting
     everything over sub-µs differences.
     """
     mask = np.ones(x.shape, bool)
-    a, b = _lsq(x, y)
+    a, b = _robust_start(x, y)
     for _ in range(iterations):
         r = y - (a + b * x)
         med = float(np.median(r[mask]))
@@ -121,10 +135,11 @@ def robust_fit(
         new = np.abs(r - med) <= mad_k * max(mad, floor_s)
         if new.sum() < 2:
             break
-        if np.array_equal(new, mask):
-            break
+        settled = np.array_equal(new, mask)
         mask = new
         a, b = _lsq(x[mask], y[mask])
+        if settled:
+            break
     return a, b, mask
 
 

@@ -150,13 +150,14 @@ def test_a_hitch_is_followed_at_once_and_the_slope_keeps_its_window() -> None:
 
 
 def test_a_stall_backlog_is_not_a_step() -> None:
-    """The agent stalls 150 ms: the game's datagrams of that time arrive together after it, each
-    delayed by a different amount; the game clock did not step."""
+    """The agent stalls 400 ms: the game's datagrams of that time (24 game frames, more than the 12
+    that confirm a step) arrive together after it, each delayed by a different amount; the game
+    clock did not step."""
     data = []
     for recv, session, truth in _hitched(0.0, 0.0, 20.0):
         t = (recv - 10 * NS) / NS
-        if 10.0 <= t < 10.15:
-            recv = 10 * NS + int(10.15 * NS) + int((t - 10.0) * 1e6)  # delivered in a burst, µs apart
+        if 10.0 <= t < 10.4:
+            recv = 10 * NS + int(10.4 * NS) + int((t - 10.0) * 1e6)  # delivered in a burst, µs apart
         data.append((recv, session, truth))
     data.sort()
     sync = ClockSync()
