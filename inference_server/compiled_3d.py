@@ -1,4 +1,5 @@
-"""The 3D branch compiled by inductor with frozen weights: the CPU paths ``compile`` and ``halves``.
+"""The 3D branch compiled by inductor with frozen weights: the CPU paths ``compile`` and ``halves``
+(and their int8 variants, whose convolutions come from quantized_3d.py).
 
 Freezing folds batch norm into the convolutions, prepacks the weights once for oneDNN's AMX kernels
 (eager reorders them on every call) and fuses the pointwise work: ≈ 1.6× the eager bf16 branch.
@@ -10,6 +11,7 @@ on disk for the next start.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
@@ -25,9 +27,14 @@ def compile_frozen(module: nn.Module, example: torch.Tensor) -> nn.Module:
     import torch._inductor.config as inductor_config
 
     # the config in force at torch.compile() is the one its compile uses
-    with inductor_config.patch(freezing=True), warnings_as_log():
+    # cpp_wrapper: the whole graph is one C++ call that releases the GIL. Python-wrapped graphs hold it
+    # in every fused kernel, so two cores' graphs (and the Zenoh callbacks) took turns: 4 cars with the
+    # 3D model 29.3 → 35.7 Hz per car
+    with inductor_config.patch(freezing=True, cpp_wrapper=True), warnings_as_log():
         compiled = torch.compile(module, dynamic=False)
-        warm(compiled, example)
+        # every graph is one more cache entry on the same forward(): up to a dozen with every path built
+        with torch._dynamo.config.patch(recompile_limit=64):
+            warm(compiled, example)
     return compiled
 
 
@@ -38,8 +45,29 @@ def warm(compiled: nn.Module, example: torch.Tensor) -> None:
 
     # inductor's own imports raise torch.jit deprecation warnings (torch internals, not calls of
     # ours): logged, as for the ONNX exporter
-    with inductor_config.patch(freezing=True), torch.inference_mode(), warnings_as_log():
+    with inductor_config.patch(freezing=True, cpp_wrapper=True), torch.inference_mode(), warnings_as_log():
         compiled(example.clone())
+
+
+# the branch's convolutions for an input of a given shape (B, 3, C, H, W): the int8 ones are built per shape
+ConvsFor = Callable[[tuple[int, ...]], nn.Module]
+
+
+def same_convs(video: VideoEncoder) -> ConvsFor:
+    """The branch's own convolutions, whatever the shape (one copy per graph)."""
+    return lambda shape: copy.deepcopy(video.convs)
+
+
+def _conv_input(window: tuple[int, ...], columns: tuple[int, int] | None = None) -> tuple[int, ...]:
+    b, c, channels, h, w = window
+    return (b, channels, c, h, w if columns is None else columns[1] - columns[0])
+
+
+def whole_branch(video: VideoEncoder, convs_for: ConvsFor, window: tuple[int, ...]) -> VideoEncoder:
+    """A copy of the branch for whole windows of shape ``window`` (1, C, 3, H, W)."""
+    branch = copy.deepcopy(video)
+    branch.convs = convs_for(_conv_input(window))
+    return branch
 
 
 def _bf16_batch(frames: torch.Tensor) -> torch.Tensor:
@@ -65,38 +93,77 @@ class WindowByWindow(nn.Module):
         return _window_by_window(self._current[0], _bf16_batch(frames))
 
 
-class HalvesBranch(nn.Module):
-    """Stands in for the model's 3D branch on two cores, one intra-op thread each: a single window as
-    two column halves (video_halves.py), the calling thread doing the left one while a worker does
-    the right; a batch of windows as two halves of the batch, each window whole."""
+class SecondCore:
+    """A worker thread with one intra-op thread and its own whole-window graph of the branch: the
+    second core of the two-core paths. A batch of frames or windows is split between it and the
+    calling thread as whole computations (``split_batch``), so they meet once, not at every op."""
 
-    def __init__(self, video: VideoEncoder, plan: HalvesPlan, window: tuple[int, ...]):
-        super().__init__()
-        self.video, self.plan = video, plan
-        self._pool = ThreadPoolExecutor(
+    def __init__(self, video: VideoEncoder, convs_for: ConvsFor, window: tuple[int, ...]):
+        self.pool = ThreadPoolExecutor(
             1, thread_name_prefix="deepracing-3d", initializer=torch.set_num_threads, initargs=(1,)
         )
+        # its own copy, compiled on its thread: one compiled graph called from two threads at once ran
+        # them in turn (2 windows: 20.3 ms; with a copy each, 12.9 ms)
         example = torch.zeros(window, dtype=torch.bfloat16)
+        self.whole = self.pool.submit(compile_frozen, whole_branch(video, convs_for, window), example).result()
+
+    def cleanup(self) -> None:
+        self.pool.shutdown(wait=False)
+
+
+class WorkerBranch(nn.Module):
+    """The 3D branch of the worker thread's copy of the model: its own whole-window graph."""
+
+    def __init__(self, core: SecondCore):
+        super().__init__()
+        self._graph = [core.whole]  # a list: not a submodule of the worker's model
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return _window_by_window(self._graph[0], _bf16_batch(frames))
+
+
+def split_batch(core: SecondCore, main: Callable, other: Callable, *batches: torch.Tensor) -> torch.Tensor:
+    """``main`` on the first half of the batch here while ``other`` does the rest on ``core``; one
+    meeting at the end. Inference mode is thread-local: the worker enters its own."""
+    n = batches[0].shape[0]
+    if n < 2:
+        return main(*batches)
+    k = (n + 1) // 2
+
+    def rest() -> torch.Tensor:
+        with torch.inference_mode():
+            return other(*(b[k:] for b in batches))
+
+    later = core.pool.submit(rest)
+    first = main(*(b[:k] for b in batches))
+    return torch.cat([first, later.result()])
+
+
+class HalvesBranch(nn.Module):
+    """Stands in for the model's 3D branch for ``halves``: a single window as two column halves
+    (video_halves.py), the calling thread doing the left one while ``core`` does the right. A batch
+    runs whole, window by window, here: the engine gives ``core`` the other half of it."""
+
+    def __init__(
+        self, video: VideoEncoder, plan: HalvesPlan, window: tuple[int, ...], convs_for: ConvsFor, core: SecondCore
+    ):
+        super().__init__()
+        self.video, self.plan, self._core = video, plan, core
+        example = torch.zeros(window, dtype=torch.bfloat16)
+
+        def half(columns: tuple[int, int], keep: tuple[int, int]) -> HalfColumnSum:
+            return HalfColumnSum(convs_for(_conv_input(window, columns)), columns, keep)
+
         # each graph is compiled (or warmed) on the thread that runs it, so its first real call meets
         # the same thread-local state and never recompiles
-        self._left = compile_frozen(HalfColumnSum(video, plan.left_input, plan.left_keep), example)
-        self._whole = compile_frozen(video, example)
-        self._right = self._pool.submit(
-            compile_frozen, HalfColumnSum(video, plan.right_input, plan.right_keep), example
-        ).result()
-        # the worker's own copy: one compiled graph called from two threads at once ran them in turn
-        # (2 windows: 20.3 ms; with a copy each, 12.9 ms)
-        self._whole_worker = self._pool.submit(compile_frozen, copy.deepcopy(video), example).result()
+        self._left = compile_frozen(half(plan.left_input, plan.left_keep), example)
+        self._whole = compile_frozen(whole_branch(video, convs_for, window), example)
+        self._right = core.pool.submit(compile_frozen, half(plan.right_input, plan.right_keep), example).result()
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         x = _bf16_batch(frames)
-        if x.shape[0] == 1:
-            right = self._pool.submit(_window_by_window, self._right, x)
-            left = _window_by_window(self._left, x)
-            return combine_halves(self.video, left, right.result(), self.plan)
-        k = (x.shape[0] + 1) // 2
-        rest = self._pool.submit(_window_by_window, self._whole_worker, x[k:])
-        return torch.cat([_window_by_window(self._whole, x[:k]), rest.result()])
-
-    def cleanup(self) -> None:
-        self._pool.shutdown(wait=False)
+        if x.shape[0] > 1:
+            return _window_by_window(self._whole, x)
+        right = self._core.pool.submit(_window_by_window, self._right, x)
+        left = _window_by_window(self._left, x)
+        return combine_halves(self.video, left, right.result(), self.plan)

@@ -29,7 +29,15 @@ from inference_server.models.base import DrivingModel, ModelMetadata
 log = logging.getLogger("deepracing.server")
 
 # relative error allowed against eager fp32 (bf16 keeps 8 mantissa bits)
-_TOLERANCE = {"eager": 0.0, "onnx": 1e-3, "bf16": 5e-2, "compile": 5e-2, "halves": 5e-2}
+_TOLERANCE = {
+    "eager": 0.0,
+    "onnx": 1e-3,
+    "bf16": 5e-2,
+    "compile": 5e-2,
+    "halves": 5e-2,
+    "compile-int8": 5e-2,
+    "halves-int8": 5e-2,
+}
 
 
 def resolve_device(device: str) -> torch.device:
@@ -43,8 +51,14 @@ def resolve_device(device: str) -> torch.device:
 
 
 def configure_threads(threads: int, interop_threads: int = 1) -> int:
-    """Intra-op threads: ``threads`` or min(cores, 4) — on a 2-core host shared with the agent, 2 at most."""
-    n = threads or max(1, min(os.cpu_count() or 1, 4))
+    """Intra-op threads: ``threads``, else min(cores, 4), but 1 on a host of 2 cores or fewer.
+
+    There the server's own Zenoh threads (and usually the game or the agent) share the cores, and a
+    descheduled intra-op thread stalls every barrier: with two, 4 cars of the 3D model got 19.9 Hz
+    per car against 35.7 Hz on one thread per core (``halves``), a single car's step 19 ms against
+    9.3 ms alone. The two-core paths (``halves``) use the second core without barriers."""
+    cores = os.cpu_count() or 1
+    n = threads or (1 if cores <= 2 else min(cores, 4))
     torch.set_num_threads(n)
     with contextlib.suppress(RuntimeError):  # only settable before the first parallel region
         torch.set_num_interop_threads(interop_threads)
@@ -101,11 +115,20 @@ class Engine:
         self.requested_accel = accel
         self.path_timings_ms: dict[str, float] = {}
         self.rejected: dict[str, str] = {}
+        self._builders: dict[str, Callable[[], _Path]] = {
+            "bf16": self._bf16,
+            "compile": self._compile,
+            "halves": self._halves,
+            "compile-int8": lambda: self._compile(int8=True),
+            "halves-int8": lambda: self._halves(int8=True),
+            "onnx": self._onnx,
+        }
         self._paths: dict[str, _Path] = {"eager": self._eager()}
         self.path = self._paths["eager"]
         self.feature_dim = int(self.encode(self.dummy_frames(1)).shape[-1])
         # auto threads: on a host shared with other busy processes (the demo's simulator and agent, other
         # users) 2+ intra-op threads can be far slower than one (a descheduled thread stalls every barrier)
+        self._may_use_two_cores = threads != 1 and (os.cpu_count() or 1) >= 2
         self._thread_options = [self.threads] + (
             [1] if threads == 0 and self.device.type == "cpu" and self.threads > 1 else []
         )
@@ -147,14 +170,29 @@ class Engine:
     def _window(self) -> tuple[int, ...]:
         return (1, self.context, 3, *self.shape[:2])
 
-    def _compile(self) -> _Path:
-        """bf16 autocast with the 3D branch compiled (compiled_3d.py). Inductor bakes the thread count
-        into its kernels: one compile per thread count."""
-        from inference_server.compiled_3d import WindowByWindow, compile_frozen
+    def _convs_for(self, video: nn.Module, int8: bool):
+        """Where the compiled graphs take the 3D branch's convolutions from: bf16 copies, or int8 ones
+        quantised from the float32 model (quantized_3d.py)."""
+        from inference_server.compiled_3d import same_convs
+
+        if not int8:
+            return same_convs(video)
+        from inference_server.quantized_3d import int8_convs
+
+        fp32_convs = self._video_branch().convs
+        return lambda shape: int8_convs(fp32_convs, shape)
+
+    def _compile(self, int8: bool = False) -> _Path:
+        """bf16 autocast with the 3D branch compiled (compiled_3d.py), its big convolutions in int8 if
+        asked. Inductor bakes the thread count into its kernels: one compile per thread count. At one
+        intra-op thread, where two cores are allowed, a batch is split with a second core."""
+        from inference_server.compiled_3d import WindowByWindow, compile_frozen, whole_branch
 
         self._video_branch()
         model = copy.deepcopy(self.model).to(torch.bfloat16)  # autocast then has no weights to cast per call
+        worker_model = copy.deepcopy(model)
         video = model.video
+        convs_for = self._convs_for(video, int8)
         branches: dict[int, nn.Module] = {}
         current: list[nn.Module] = []
 
@@ -163,17 +201,43 @@ class Engine:
             if k not in branches:
                 log.info("compiling the 3D branch for %d thread(s) (≈ 5–25 s; cached on disk after)", k)
                 example = torch.zeros(self._window(), dtype=torch.bfloat16)
-                branches[k] = compile_frozen(copy.deepcopy(video), example)
+                branches[k] = compile_frozen(whole_branch(video, convs_for, self._window()), example)
             current[:] = [branches[k]]
 
         set_threads(torch.get_num_threads())
         model.video = WindowByWindow(current)
-        return self._autocast_path("compile", model, set_threads=set_threads)
+        name = "compile-int8" if int8 else "compile"
+        main = self._autocast_path(name, model, set_threads=set_threads)
+        if not self._may_use_two_cores:
+            return main
+        from inference_server.compiled_3d import SecondCore
 
-    def _halves(self) -> _Path:
-        """As ``compile``, on two cores with one intra-op thread each (compiled_3d.HalvesBranch): one
-        window as two exact column halves (video_halves.py), a batch as two halves of the batch."""
-        from inference_server.compiled_3d import HalvesBranch
+        return self._with_second_core(main, worker_model, SecondCore(video, convs_for, self._window()))
+
+    def _with_second_core(self, main: _Path, worker_model: DrivingModel, core) -> _Path:
+        """``main`` with batches (several cars' frames or windows) split with a second core: the worker
+        thread runs whole encodes and heads on its own copy of the model, so the two meet once."""
+        from inference_server.compiled_3d import WorkerBranch, split_batch
+
+        worker_model.video = WorkerBranch(core)
+        other = self._autocast_path(main.name, worker_model)
+
+        def encode(x: torch.Tensor) -> torch.Tensor:
+            if torch.get_num_threads() > 1:  # intra-op threads share the batch already
+                return main.encode(x)
+            return split_batch(core, main.encode, other.encode, x)
+
+        def head(f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            if torch.get_num_threads() > 1:
+                return main.head(f, x)
+            return split_batch(core, main.head, other.head, f, x)
+
+        return _Path(main.name, encode, head, [*main.cleanup, core], main.set_threads, main.threads)
+
+    def _halves(self, int8: bool = False) -> _Path:
+        """As ``compile``, on two cores with one intra-op thread each: one window as two exact column
+        halves (video_halves.py, compiled_3d.HalvesBranch), a batch split between the two cores."""
+        from inference_server.compiled_3d import HalvesBranch, SecondCore
         from inference_server.video_halves import plan_halves
 
         self._video_branch()
@@ -182,8 +246,13 @@ class Engine:
         log.info("compiling the 3D branch as two column halves (≈ 10–40 s; cached on disk after)")
         torch.set_num_threads(1)  # inductor bakes the thread count in: each half's graph is single-threaded
         model = copy.deepcopy(self.model).to(torch.bfloat16)
-        model.video = HalvesBranch(model.video, plan_halves(model.video, self.shape[1]), self._window())
-        return self._autocast_path("halves", model, threads=(1,), cleanup=[model.video])
+        worker_model = copy.deepcopy(model)
+        video = model.video
+        convs_for = self._convs_for(video, int8)
+        core = SecondCore(video, convs_for, self._window())
+        model.video = HalvesBranch(video, plan_halves(video, self.shape[1]), self._window(), convs_for, core)
+        main = self._autocast_path("halves-int8" if int8 else "halves", model, threads=(1,))
+        return self._with_second_core(main, worker_model, core)
 
     def _onnx(self) -> _Path:
         import onnxruntime as ort
@@ -246,7 +315,9 @@ class Engine:
             return [accel]
         names = ["eager", "bf16"]
         if self.metadata.use_3d and self.device.type == "cpu":
-            names += ["compile", "halves"]
+            names += ["compile", "compile-int8"]
+            if self._may_use_two_cores:  # --threads 1 asks for one core, and the halves take two
+                names += ["halves", "halves-int8"]
         if self.device.type == "cpu":
             names.append("onnx")
         return names
@@ -265,7 +336,7 @@ class Engine:
                 continue
             try:
                 with torch.no_grad():
-                    p = self._paths.get(name) or getattr(self, f"_{name}")()
+                    p = self._paths.get(name) or self._builders[name]()
                 with torch.inference_mode():
                     out = p.head(feats_in, win).float()
                     f = p.encode(win[0]).float()

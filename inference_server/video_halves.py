@@ -84,9 +84,9 @@ class HalfColumnSum(nn.Module):
     """One half: the branch's convolutions on a column crop, summed over its kept output columns and
     all rows (the numerator of the branch's spatial mean)."""
 
-    def __init__(self, video: VideoEncoder, columns: tuple[int, int], keep: tuple[int, int]):
+    def __init__(self, convs: nn.Module, columns: tuple[int, int], keep: tuple[int, int]):
         super().__init__()
-        self.convs = video.convs
+        self.convs = convs  # the branch's convolutions (for int8 ones: built for this crop's shape)
         self.columns, self.keep = columns, keep
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:

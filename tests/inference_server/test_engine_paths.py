@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 
 import numpy as np
@@ -36,7 +37,10 @@ def eager_3d(model_3d):
     return Engine(model_3d, "cpu", "eager", 1)
 
 
-@pytest.mark.parametrize("accel", ["bf16", "onnx", pytest.param("compile", marks=needs_compiler)])
+@pytest.mark.parametrize(
+    "accel",
+    ["bf16", "onnx", *(pytest.param(a, marks=needs_compiler) for a in ("compile", "compile-int8"))],
+)
 def test_paths_agree_with_eager_fp32(model_3d, eager_3d, accel):
     w = _windows(model_3d, 3)
     engine = Engine(model_3d, "cpu", accel, 1)
@@ -45,16 +49,21 @@ def test_paths_agree_with_eager_fp32(model_3d, eager_3d, accel):
 
 
 @needs_compiler
-def test_halves_agree_with_eager_serve_batches_and_never_recompile(model_3d, eager_3d):
+@pytest.mark.parametrize(("accel", "threads"), [("halves", 1), ("halves-int8", 1), ("compile-int8", 0)])
+def test_two_core_paths_agree_with_eager_serve_batches_and_never_recompile(model_3d, eager_3d, accel, threads):
+    """``halves`` split one window by columns, and every two-core path (``compile`` at one thread when
+    two cores are allowed) splits a batch between two threads: the same numbers either way."""
     from torch._dynamo.utils import counters
 
-    engine = Engine(model_3d, "cpu", "halves", 1)
-    assert engine.accel == "halves" and engine.threads == 1
+    if threads == 0 and (os.cpu_count() or 1) > 2:
+        pytest.skip("threads 0 means one thread per core only on a host of 2 cores or fewer")
+    engine = Engine(model_3d, "cpu", accel, threads)
+    assert engine.accel == accel and engine.threads == 1
     compiled = sum(counters["stats"].values())
     w = _windows(model_3d, 3, seed=1)
     batch = engine.predict_window(w)
     alone = np.concatenate([engine.predict_window(w[i : i + 1]) for i in range(3)])
-    assert _rel(batch, eager_3d.predict_window(w)) <= _TOLERANCE["halves"]
+    assert _rel(batch, eager_3d.predict_window(w)) <= _TOLERANCE[accel]
     np.testing.assert_allclose(batch, alone, rtol=1e-2, atol=1e-3)
     # the streaming path: one new frame encoded, the head on the cached window
     x = engine.preprocess(w[0])
@@ -63,13 +72,21 @@ def test_halves_agree_with_eager_serve_batches_and_never_recompile(model_3d, eag
     assert sum(counters["stats"].values()) == compiled, "a compiled graph was rebuilt while serving"
 
 
+def test_one_thread_means_one_core_and_the_two_core_halves_are_left_out():
+    model = small_model("bezier")
+    one_core = Engine(model, "cpu", "eager", 1)._candidates("auto")
+    assert {"compile", "compile-int8"} <= set(one_core) and not {"halves", "halves-int8"} & set(one_core)
+    if (os.cpu_count() or 1) >= 2:
+        assert {"halves", "halves-int8"} <= set(Engine(model, "cpu", "eager", 0)._candidates("auto"))
+
+
 def test_a_path_that_cannot_serve_this_model_is_refused_with_its_reason():
     from protocol.errors import UsageError
 
     with pytest.raises(UsageError, match="3D-conv model"):
         Engine(small_model("bezier_no3d"), "cpu", "halves", 1)
     auto = Engine(small_model("bezier_no3d"), "cpu", "auto", 1)
-    assert not {"compile", "halves"} & set(auto.describe()["candidates_ms"])
+    assert not {"compile", "halves", "compile-int8", "halves-int8"} & set(auto.describe()["candidates_ms"])
 
 
 def test_building_the_paths_leaves_the_served_model_untouched():

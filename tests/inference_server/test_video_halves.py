@@ -21,8 +21,8 @@ def _branch(height: int, width: int, seed: int = 0) -> VideoEncoder:
 
 
 def _halves(video: VideoEncoder, x: torch.Tensor, plan: HalvesPlan) -> torch.Tensor:
-    left = HalfColumnSum(video, plan.left_input, plan.left_keep)(x)
-    right = HalfColumnSum(video, plan.right_input, plan.right_keep)(x)
+    left = HalfColumnSum(video.convs, plan.left_input, plan.left_keep)(x)
+    right = HalfColumnSum(video.convs, plan.right_input, plan.right_keep)(x)
     return combine_halves(video, left, right, plan)
 
 
