@@ -13,8 +13,9 @@ measures per frame:
 
 Then 4 cars on one server: this process publishes 60 Hz frames for 4 cars (4 real simulators and
 agents would not fit beside the server on a 2-core box) and reports each car's prediction rate.
-The server runs with one intra-op thread (`--threads`; it shares the 2 cores with the other roles),
-its inference path its own `auto` choice. Baseline: the paper's 61 ms control loop (GTX 1080Ti);
+In the loop the server runs with one intra-op thread (`--threads 1`: one core, as it shares the 2
+cores with the other roles); for the 4 cars with its own choice (`--cars-threads 0`), as a server
+box would. The inference path is its own `auto` choice. Baseline: the paper's 61 ms control loop (GTX 1080Ti);
 ratios are printed beside the figures.
 
     .venv/bin/python benchmarks/bench_loop.py [--configs bezier bezier_no3d] [--seconds 15]
@@ -224,6 +225,13 @@ def main() -> int:
         help="the server's intra-op threads (default 1: the server shares 2 cores with the simulator, agent and "
         "controller, where a second intra-op thread stalls at every barrier; 0 = the server's own choice)",
     )
+    ap.add_argument(
+        "--cars-threads",
+        type=int,
+        default=0,
+        help="the 4-car server's intra-op threads (default 0 = its own choice: only this process shares its cores, "
+        "and one thread per core lets it split the cars' batch between two cores)",
+    )
     ap.add_argument("--skip-cars", action="store_true")
     ap.add_argument("--skip-loop", action="store_true", help="only the 4-car part")
     ap.add_argument(
@@ -274,7 +282,7 @@ def main() -> int:
             for name in args.configs:
                 ckpt, origin = checkpoint_for(name, Path(tmp))
                 port = free_port()
-                proc = start_server(ckpt, port, args.accel or "auto", args.threads)
+                proc = start_server(ckpt, port, args.accel or "auto", args.cars_threads)
                 sess = zenoh.open(zenoh.Config.from_json5(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"]).to_json5()))
                 try:
                     wait_ready(sess, f"bench{port}", proc)

@@ -315,9 +315,11 @@ class Engine:
             return [accel]
         names = ["eager", "bf16"]
         if self.metadata.use_3d and self.device.type == "cpu":
-            names += ["compile", "compile-int8"]
-            if self._may_use_two_cores:  # --threads 1 asks for one core, and the halves take two
-                names += ["halves", "halves-int8"]
+            layouts = ["compile"] + (["halves"] if self._may_use_two_cores else [])  # --threads 1: one core
+            # with int8 dot products (VNNI, AMX) the int8 twin of a layout is the faster one (one core:
+            # 7.0 vs 10.9 ms a window); the bf16 one is built only if the int8 one is rejected
+            int8_first = _fast_int8()
+            names += [f"{n}-int8" for n in layouts] if int8_first else [*layouts, *(f"{n}-int8" for n in layouts)]
         if self.device.type == "cpu":
             names.append("onnx")
         return names
@@ -330,7 +332,8 @@ class Engine:
             ref_f = self.model.encode_frames(win[0])
             ref = self.model.head(feats_in, win)
         ok: dict[str, _Path] = {}
-        for name in self._candidates(accel):
+        names = self._candidates(accel)
+        for name in names:
             if name == "onnx" and self.device.type != "cpu":
                 self.rejected[name] = "onnxruntime path is CPU only here"
                 continue
@@ -343,14 +346,19 @@ class Engine:
                 err = max(_rel_err(out, ref), _rel_err(f, ref_f))
                 if not torch.isfinite(out).all() or err > _TOLERANCE[name]:
                     self.rejected[name] = f"output differs from eager fp32 by {err:.2e} (limit {_TOLERANCE[name]:.0e})"
-                    continue
-                ok[name] = p
+                    for c in p.cleanup:
+                        c.cleanup()
+                else:
+                    ok[name] = p
             except Exception as exc:  # a path that cannot be built here is skipped, with the reason kept
                 self.rejected[name] = f"{type(exc).__name__}: {exc}"
                 if accel != "auto":
                     from protocol.errors import UsageError
 
                     raise UsageError(f"--accel {name} does not work for this model here: {exc}") from exc
+            twin = name.removesuffix("-int8")
+            if accel == "auto" and name in self.rejected and twin != name and twin not in names:
+                names.append(twin)  # the int8 twin was rejected: the bf16 layout after all
         if accel != "auto" and accel not in ok:
             from protocol.errors import UsageError
 
@@ -451,6 +459,14 @@ class Engine:
             "candidates_ms": {k: round(v, 3) for k, v in self.path_timings_ms.items()},
             "rejected": self.rejected,
         }
+
+
+def _fast_int8() -> bool:
+    """Whether this CPU has int8 dot-product instructions (VNNI or AMX) for oneDNN's int8 kernels."""
+    try:
+        return bool(torch.cpu._is_vnni_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # a torch without these probes: build both and let the timing decide
+        return False
 
 
 def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from inference_server.engine import _TOLERANCE, Engine
+from inference_server.engine import _TOLERANCE, Engine, _fast_int8
 from tests.inference_server.serving_helpers import small_model
 
 needs_compiler = pytest.mark.skipif(
@@ -74,10 +74,20 @@ def test_two_core_paths_agree_with_eager_serve_batches_and_never_recompile(model
 
 def test_one_thread_means_one_core_and_the_two_core_halves_are_left_out():
     model = small_model("bezier")
-    one_core = Engine(model, "cpu", "eager", 1)._candidates("auto")
-    assert {"compile", "compile-int8"} <= set(one_core) and not {"halves", "halves-int8"} & set(one_core)
+    one_core = set(Engine(model, "cpu", "eager", 1)._candidates("auto"))
+    assert "compile-int8" in one_core and not {"halves", "halves-int8"} & one_core
+    assert ("compile" in one_core) == (not _fast_int8())  # with int8 dot products, the bf16 twin only as a fallback
     if (os.cpu_count() or 1) >= 2:
-        assert {"halves", "halves-int8"} <= set(Engine(model, "cpu", "eager", 0)._candidates("auto"))
+        assert "halves-int8" in Engine(model, "cpu", "eager", 0)._candidates("auto")
+
+
+@needs_compiler
+def test_a_rejected_int8_path_falls_back_to_its_bf16_twin(monkeypatch):
+    import inference_server.engine as engine_module
+
+    monkeypatch.setitem(engine_module._TOLERANCE, "compile-int8", -1.0)  # nothing passes
+    engine = Engine(small_model("bezier"), "cpu", "auto", 1)
+    assert "compile-int8" in engine.rejected and "compile" in engine.describe()["candidates_ms"]
 
 
 def test_a_path_that_cannot_serve_this_model_is_refused_with_its_reason():
