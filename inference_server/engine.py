@@ -54,9 +54,10 @@ def configure_threads(threads: int, interop_threads: int = 1) -> int:
     """Intra-op threads: ``threads``, else min(cores, 4), but 1 on a host of 2 cores or fewer.
 
     There the server's own Zenoh threads (and usually the game or the agent) share the cores, and a
-    descheduled intra-op thread stalls every barrier: with two, 4 cars of the 3D model got 19.9 Hz
-    per car against 35.7 Hz on one thread per core (``halves``), a single car's step 19 ms against
-    9.3 ms alone. The two-core paths (``halves``) use the second core without barriers."""
+    descheduled intra-op thread stalls every barrier: with two, 4 cars of the 3D model got 20.0 Hz
+    per car against 38.0 Hz on one thread per core with the batch split between the cores, and a
+    single car's step took 19 ms in the loop against 9.3 ms alone. The second core is used without
+    barriers instead (``Engine._with_second_core``, ``halves``)."""
     cores = os.cpu_count() or 1
     n = threads or (1 if cores <= 2 else min(cores, 4))
     torch.set_num_threads(n)
@@ -190,7 +191,7 @@ class Engine:
 
         self._video_branch()
         model = copy.deepcopy(self.model).to(torch.bfloat16)  # autocast then has no weights to cast per call
-        worker_model = copy.deepcopy(model)
+        worker_model = copy.deepcopy(model) if self._may_use_two_cores else None
         video = model.video
         convs_for = self._convs_for(video, int8)
         branches: dict[int, nn.Module] = {}
@@ -208,7 +209,7 @@ class Engine:
         model.video = WindowByWindow(current)
         name = "compile-int8" if int8 else "compile"
         main = self._autocast_path(name, model, set_threads=set_threads)
-        if not self._may_use_two_cores:
+        if worker_model is None:
             return main
         from inference_server.compiled_3d import SecondCore
 
@@ -232,7 +233,9 @@ class Engine:
                 return main.head(f, x)
             return split_batch(core, main.head, other.head, f, x)
 
-        return _Path(main.name, encode, head, [*main.cleanup, core], main.set_threads, main.threads)
+        return _Path(
+            main.name, encode, head, cleanup=[*main.cleanup, core], set_threads=main.set_threads, threads=main.threads
+        )
 
     def _halves(self, int8: bool = False) -> _Path:
         """As ``compile``, on two cores with one intra-op thread each: one window as two exact column
