@@ -1,10 +1,11 @@
 """The model on its device behind one small interface: preprocess, encode one frame at a time, run the head.
 
-Several execution paths ("accel") compute the same function: eager fp32,
-bf16 autocast (worth it for the 3D-conv models on CPU), bf16 with the 3D branch compiled by
-inductor (``compile``; ``halves``: as two column halves on two cores) and onnxruntime. ``auto`` measures each
-candidate on a dummy window at start-up, drops any whose output strays from eager fp32, and keeps
-the fastest, so the default is the fastest *correct* path on this machine.
+Several execution paths ("accel") compute the same function: eager fp32, bf16 autocast (worth it for
+the 3D-conv models on CPU), bf16 with the 3D branch compiled by inductor (``compile``; ``halves``:
+one window as two column halves on two cores), the same with the branch's big convolutions in int8
+(``compile-int8``, ``halves-int8``) and onnxruntime. ``auto`` measures each candidate on a dummy
+window at start-up, drops any whose output strays from eager fp32, and keeps the fastest, so the
+default is the fastest *correct* path on this machine.
 """
 
 from __future__ import annotations
