@@ -21,16 +21,18 @@ from inference_server.engine import warnings_as_log
 from inference_server.models.layers import VideoEncoder
 from inference_server.video_halves import HalfColumnSum, HalvesPlan, combine_halves
 
+# freezing: batch norm folded, weights prepacked. cpp_wrapper: the whole graph is one C++ call that
+# releases the GIL; a Python-wrapped graph holds it in every fused kernel, so two cores' graphs (and
+# the Zenoh callbacks) took turns: 4 cars with the 3D model 29.3 → 35.7 Hz per car
+_INDUCTOR = {"freezing": True, "cpp_wrapper": True}
+
 
 def compile_frozen(module: nn.Module, example: torch.Tensor) -> nn.Module:
     """``module`` compiled with frozen weights, compiled now (its first call) on ``example``."""
     import torch._inductor.config as inductor_config
 
     # the config in force at torch.compile() is the one its compile uses
-    # cpp_wrapper: the whole graph is one C++ call that releases the GIL. Python-wrapped graphs hold it
-    # in every fused kernel, so two cores' graphs (and the Zenoh callbacks) took turns: 4 cars with the
-    # 3D model 29.3 → 35.7 Hz per car
-    with inductor_config.patch(freezing=True, cpp_wrapper=True), warnings_as_log():
+    with inductor_config.patch(**_INDUCTOR), warnings_as_log():
         compiled = torch.compile(module, dynamic=False)
         # every graph is one more cache entry on the same forward(): up to a dozen with every path built
         with torch._dynamo.config.patch(recompile_limit=64):
@@ -45,7 +47,7 @@ def warm(compiled: nn.Module, example: torch.Tensor) -> None:
 
     # inductor's own imports raise torch.jit deprecation warnings (torch internals, not calls of
     # ours): logged, as for the ONNX exporter
-    with inductor_config.patch(freezing=True, cpp_wrapper=True), torch.inference_mode(), warnings_as_log():
+    with inductor_config.patch(**_INDUCTOR), torch.inference_mode(), warnings_as_log():
         compiled(example.clone())
 
 
