@@ -85,7 +85,8 @@ def _window_by_window(graph: nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 
 class WindowByWindow(nn.Module):
-    """Stands in for the model's 3D branch: the compiled batch-1 graph ``current[0]`` on each window."""
+    """Stands in for the model's 3D branch: the compiled batch-1 graph ``current[0]`` on each window
+    (a list, not a submodule: ``compile`` swaps in the graph of the current thread count)."""
 
     def __init__(self, current: list[nn.Module]):
         super().__init__()
@@ -113,17 +114,6 @@ class SecondCore:
         self.pool.shutdown(wait=False)
 
 
-class WorkerBranch(nn.Module):
-    """The 3D branch of the worker thread's copy of the model: its own whole-window graph."""
-
-    def __init__(self, core: SecondCore):
-        super().__init__()
-        self._graph = [core.whole]  # a list: not a submodule of the worker's model
-
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return _window_by_window(self._graph[0], _bf16_batch(frames))
-
-
 def split_batch(core: SecondCore, main: Callable, other: Callable, *batches: torch.Tensor) -> torch.Tensor:
     """``main`` on the first half of the batch here while ``other`` does the rest on ``core``; one
     meeting at the end. Inference mode is thread-local: the worker enters its own."""
@@ -142,9 +132,9 @@ def split_batch(core: SecondCore, main: Callable, other: Callable, *batches: tor
 
 
 class HalvesBranch(nn.Module):
-    """Stands in for the model's 3D branch for ``halves``: a single window as two column halves
-    (video_halves.py), the calling thread doing the left one while ``core`` does the right. A batch
-    runs whole, window by window, here: the engine gives ``core`` the other half of it."""
+    """Stands in for the model's 3D branch for ``halves``: each window as two column halves
+    (video_halves.py), the calling thread doing the left one while ``core`` does the right. Only for
+    one window at a time: the engine splits a batch between the two cores as whole windows."""
 
     def __init__(
         self, video: VideoEncoder, plan: HalvesPlan, window: tuple[int, ...], convs_for: ConvsFor, core: SecondCore
@@ -159,13 +149,13 @@ class HalvesBranch(nn.Module):
         # each graph is compiled (or warmed) on the thread that runs it, so its first real call meets
         # the same thread-local state and never recompiles
         self._left = compile_frozen(half(plan.left_input, plan.left_keep), example)
-        self._whole = compile_frozen(whole_branch(video, convs_for, window), example)
         self._right = core.pool.submit(compile_frozen, half(plan.right_input, plan.right_keep), example).result()
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         x = _bf16_batch(frames)
-        if x.shape[0] > 1:
-            return _window_by_window(self._whole, x)
-        right = self._core.pool.submit(_window_by_window, self._right, x)
-        left = _window_by_window(self._left, x)
-        return combine_halves(self.video, left, right.result(), self.plan)
+        sums = []
+        for i in range(x.shape[0]):
+            right = self._core.pool.submit(_window_by_window, self._right, x[i : i + 1])
+            left = _window_by_window(self._left, x[i : i + 1])
+            sums.append((left, right.result()))
+        return torch.cat([combine_halves(self.video, left, right, self.plan) for left, right in sums])

@@ -216,12 +216,13 @@ class Engine:
 
         return self._with_second_core(main, worker_model, SecondCore(video, convs_for, self._window()))
 
-    def _with_second_core(self, main: _Path, worker_model: DrivingModel, core) -> _Path:
+    def _with_second_core(self, main: _Path, worker_model: DrivingModel, core, single: _Path | None = None) -> _Path:
         """``main`` with batches (several cars' frames or windows) split with a second core: the worker
-        thread runs whole encodes and heads on its own copy of the model, so the two meet once."""
-        from inference_server.compiled_3d import WorkerBranch, split_batch
+        thread runs whole encodes and heads on its own copy of the model, so the two meet once.
+        ``single``, if given, runs a head of one window (``halves``: that window split by columns)."""
+        from inference_server.compiled_3d import WindowByWindow, split_batch
 
-        worker_model.video = WorkerBranch(core)
+        worker_model.video = WindowByWindow([core.whole])
         other = self._autocast_path(main.name, worker_model)
 
         def encode(x: torch.Tensor) -> torch.Tensor:
@@ -230,6 +231,8 @@ class Engine:
             return split_batch(core, main.encode, other.encode, x)
 
         def head(f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            if single is not None and x.shape[0] == 1:
+                return single.head(f, x)
             if torch.get_num_threads() > 1:
                 return main.head(f, x)
             return split_batch(core, main.head, other.head, f, x)
@@ -241,7 +244,7 @@ class Engine:
     def _halves(self, int8: bool = False) -> _Path:
         """As ``compile``, on two cores with one intra-op thread each: one window as two exact column
         halves (video_halves.py, compiled_3d.HalvesBranch), a batch split between the two cores."""
-        from inference_server.compiled_3d import HalvesBranch, SecondCore
+        from inference_server.compiled_3d import HalvesBranch, SecondCore, WindowByWindow, compile_frozen, whole_branch
         from inference_server.video_halves import plan_halves
 
         self._video_branch()
@@ -250,13 +253,17 @@ class Engine:
         log.info("compiling the 3D branch as two column halves (≈ 10–40 s; cached on disk after)")
         torch.set_num_threads(1)  # inductor bakes the thread count in: each half's graph is single-threaded
         model = copy.deepcopy(self.model).to(torch.bfloat16)
-        worker_model = copy.deepcopy(model)
+        whole_model, worker_model = copy.deepcopy(model), copy.deepcopy(model)
         video = model.video
         convs_for = self._convs_for(video, int8)
         core = SecondCore(video, convs_for, self._window())
         model.video = HalvesBranch(video, plan_halves(video, self.shape[1]), self._window(), convs_for, core)
-        main = self._autocast_path("halves-int8" if int8 else "halves", model, threads=(1,))
-        return self._with_second_core(main, worker_model, core)
+        example = torch.zeros(self._window(), dtype=torch.bfloat16)
+        whole_model.video = WindowByWindow([compile_frozen(whole_branch(video, convs_for, self._window()), example)])
+        name = "halves-int8" if int8 else "halves"
+        halves = self._autocast_path(name, model)
+        main = self._autocast_path(name, whole_model, threads=(1,))
+        return self._with_second_core(main, worker_model, core, single=halves)
 
     def _onnx(self) -> _Path:
         import onnxruntime as ort
