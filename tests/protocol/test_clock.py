@@ -126,9 +126,9 @@ def _hitched(step_s: float, at_s: float, seconds: float, slope: float = 1.00002)
     out = []
     for k in range(int(seconds * 60)):
         t = k / 60
-        session = 200.0 + slope * t - (step_s if t >= at_s else 0.0)
+        session = 200.0 + slope * t - (step_s if t >= at_s else 0.0)  # sent on time: also the truth
         recv = 10 * NS + int((t + 60e-6 + rng.exponential(150e-6)) * NS)
-        out.append((recv, session, 200.0 + slope * t - (step_s if t >= at_s else 0.0)))
+        out.append((recv, session, session))
     return out
 
 
