@@ -28,8 +28,21 @@ import numpy as np
 import torch
 from torch import nn
 
+from inference_server.build_warnings import warnings_as_log
+from inference_server.compiled_3d import (
+    HalvesBranch,
+    SecondCore,
+    WindowByWindow,
+    compile_frozen,
+    same_convs,
+    split_batch,
+    whole_branch,
+)
 from inference_server.cpu_support import cpu_support
 from inference_server.models.base import DrivingModel, ModelMetadata
+from inference_server.quantized_3d import int8_convs
+from inference_server.video_halves import plan_halves
+from protocol.errors import UsageError
 
 log = logging.getLogger("deepracing.server")
 
@@ -50,8 +63,6 @@ def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():
-        from protocol.errors import UsageError
-
         raise UsageError(f"device {device!r} asked for but CUDA is not available here (use --device cpu or auto)")
     return torch.device(device)
 
@@ -187,12 +198,8 @@ class Engine:
     def _convs_for(self, video: nn.Module, int8: bool):
         """Where the compiled graphs take the 3D branch's convolutions from: bf16 copies, or int8 ones
         quantised from the float32 model (quantized_3d.py)."""
-        from inference_server.compiled_3d import same_convs
-
         if not int8:
             return same_convs(video)
-        from inference_server.quantized_3d import int8_convs
-
         fp32_convs = self._video_branch().convs
         return lambda shape: int8_convs(fp32_convs, shape)
 
@@ -201,8 +208,6 @@ class Engine:
         asked, or all of it in fp32 (``fp32``: for CPUs without bf16 kernels). Inductor bakes the
         thread count into its kernels: one compile per thread count. At one intra-op thread, where two
         cores are allowed, a batch is split with a second core."""
-        from inference_server.compiled_3d import WindowByWindow, compile_frozen, whole_branch
-
         self._video_branch()
         dtype = torch.float32 if fp32 else torch.bfloat16
         model = copy.deepcopy(self.model).to(dtype)  # autocast then has no weights to cast per call
@@ -226,16 +231,12 @@ class Engine:
         main = self._path_of(name, model, dtype, set_threads=set_threads)
         if worker_model is None:
             return main
-        from inference_server.compiled_3d import SecondCore
-
         return self._with_second_core(main, worker_model, SecondCore(video, convs_for, self._window(), dtype))
 
     def _with_second_core(self, main: _Path, worker_model: DrivingModel, core, single: _Path | None = None) -> _Path:
         """``main`` with batches (several cars' frames or windows) split with a second core: the worker
         thread runs whole encodes and heads on its own copy of the model, so the two meet once.
         ``single``, if given, runs a head of one window (``halves``: that window split by columns)."""
-        from inference_server.compiled_3d import WindowByWindow, split_batch
-
         worker_model.video = WindowByWindow([core.whole], core.dtype)
         other = self._path_of(main.name, worker_model, core.dtype)
 
@@ -258,9 +259,6 @@ class Engine:
     def _halves(self, int8: bool = False) -> _Path:
         """As ``compile``, on two cores with one intra-op thread each: one window as two exact column
         halves (video_halves.py, compiled_3d.HalvesBranch), a batch split between the two cores."""
-        from inference_server.compiled_3d import HalvesBranch, SecondCore, WindowByWindow, compile_frozen, whole_branch
-        from inference_server.video_halves import plan_halves
-
         self._video_branch()
         if (os.cpu_count() or 1) < 2:
             raise ValueError("two column halves need two cores")
@@ -341,12 +339,10 @@ class Engine:
         if accel != "auto":
             reason = self._refusal(accel)
             if reason is not None:
-                from protocol.errors import UsageError
-
                 raise UsageError(f"--accel {accel} is not offered on this CPU: {reason}")
             return [accel]
         names = ["eager", "bf16"]
-        if self.metadata.use_3d and self.device.type == "cpu":
+        if getattr(self.model, "video", None) is not None and self.device.type == "cpu":  # the paper's 3D branch
             layouts = ["compile"] + (["halves"] if self._may_use_two_cores else [])  # --threads 1: one core
             # with int8 dot products (VNNI, AMX) the int8 twin of a layout is the faster one (one core:
             # 7.0 vs 10.9 ms a window); the bf16 one is built only if the int8 one is rejected. Without
@@ -404,15 +400,11 @@ class Engine:
                 self.rejected[name] = f"{type(exc).__name__}: {exc}"
                 log.warning("inference path %s could not be built: %s", name, self.rejected[name].splitlines()[0])
                 if accel != "auto":
-                    from protocol.errors import UsageError
-
                     raise UsageError(f"--accel {name} does not work for this model here: {exc}") from exc
             twin = name.removesuffix("-int8")
             if accel == "auto" and name in self.rejected and twin not in (name, *names) and not self._refusal(twin):
                 names.append(twin)  # the int8 twin was rejected: the bf16 layout after all
         if accel != "auto" and accel not in ok:
-            from protocol.errors import UsageError
-
             raise UsageError(f"--accel {accel} is not usable for this model: {self.rejected.get(accel)}")
         combos = {(n, k): p for n, p in ok.items() for k in (p.threads or self._thread_options)}
         timings = self._time_paths(combos) if len(combos) > 1 else dict.fromkeys(combos, float("nan"))
@@ -520,15 +512,3 @@ def _fast_int8() -> bool:
 def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
     a, b = a.float().cpu(), b.float().cpu()
     return float((a - b).abs().max() / (b.abs().max() + 1e-3))
-
-
-@contextlib.contextmanager
-def warnings_as_log():
-    """Tracer/exporter warnings are expected while building a path; log them instead of printing."""
-    import warnings
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        yield
-    for w in caught[:3]:
-        log.debug("while building an inference path: %s", w.message)

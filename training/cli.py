@@ -9,7 +9,7 @@ from pathlib import Path
 from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int, unit_float
 from protocol.errors import UsageError
 
-MODELS = ("pilotnet", "cnn_lstm", "waypoint", "waypoint_no3d", "bezier", "bezier_no3d")
+MODELS = ("pilotnet", "cnn_lstm", "waypoint", "waypoint_no3d", "bezier", "bezier_no3d", "bezier_stream3d")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -69,8 +69,14 @@ def register(subparsers) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_label)
 
-    p = subparsers.add_parser("train", help="train one of the six model configurations")
-    p.add_argument("model", choices=MODELS, help="which of the paper's six configurations")
+    p = subparsers.add_parser(
+        "train", help="train one of the model configurations (the paper's six and our streaming one)"
+    )
+    p.add_argument(
+        "model",
+        choices=MODELS,
+        help="the paper's six configurations, or bezier_stream3d (ours: a streaming causal 3D branch)",
+    )
     p.add_argument(
         "--data", type=Path, nargs="+", required=True, help="dataset directories (`deepracing label`, `dagger`)"
     )

@@ -136,6 +136,32 @@ def _metadata(cfg: TrainConfig, ds: LabelledDataset) -> ModelMetadata:
     return default_metadata(cfg.model, **overrides)
 
 
+def _warm_start_metadata(metadata: ModelMetadata, model: str, init: Path) -> ModelMetadata:
+    """``--init`` from another configuration: only a no-3D model into its streaming twin (same encoder,
+    LSTM and head; the motion branch is new and starts at zero, so training begins at the init's output)."""
+    from inference_server.models.registry import CONFIGURATIONS, configuration_name
+
+    have = configuration_name(metadata)
+    if have == model:
+        return metadata
+    if not (model.endswith("_stream3d") and have == model.replace("_stream3d", "_no3d")):
+        raise UsageError(
+            f"--init {init} holds a {have} model; it can start a {have} run"
+            + (f" or a {have.replace('_no3d', '_stream3d')} one" if have.endswith("_no3d") else "")
+            + f", not {model}"
+        )
+    fields = {k: v for k, v in CONFIGURATIONS[model].items() if k in ("use_3d", "temporal")}
+    return metadata.model_copy(update={**fields, "model_id": model})
+
+
+def _load_warm_start(model: DrivingModel, state: dict, init: Path, is_main: bool) -> None:
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or any(not k.startswith("motion.") for k in missing):
+        raise UsageError(f"--init {init}: its weights do not fit this model ({len(unexpected)} unexpected tensors)")
+    if missing and is_main:
+        print(f"warm start from {init}: every tensor but the new motion branch ({len(missing)} tensors)")
+
+
 def _to_tensors(batch: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -269,6 +295,7 @@ def train(cfg: TrainConfig) -> dict:
         if not Path(cfg.init).is_file():
             raise UsageError(f"--init: no checkpoint at {cfg.init}")
         init, metadata = read_checkpoint(cfg.init)
+        metadata = _warm_start_metadata(metadata, cfg.model, cfg.init)
         if cfg.model_id:
             metadata = metadata.model_copy(update={"model_id": cfg.model_id})
         state_init = {k: (v.float() if v.is_floating_point() else v) for k, v in init["state_dict"].items()}
@@ -286,7 +313,7 @@ def train(cfg: TrainConfig) -> dict:
     if state:
         model.load_state_dict(state["state_dict"])
     elif cfg.init is not None:
-        model.load_state_dict(state_init)
+        _load_warm_start(model, state_init, cfg.init, is_main=rank == 0)
     run = cfg.run_length if c > 1 else 1
     if run > 1:
         run = min(run, cfg.batch_size)

@@ -2,7 +2,9 @@
 
 Per-frame CNN features drive C calls of an LSTM (hidden h) that build a learned encoding of the
 context; p more calls are fed by the 3D-convolution branch (``use_3d``) or by learned constants
-(the paper's ablation). Waypoint predictor: the p outputs → linear → p waypoints (x forward,
+(the paper's ablation). Ours beside them (``temporal="streaming"``): the constants plus a streaming
+causal motion term (layers.StreamingMotion) whose per-frame input is part of each frame's cached
+features, so a new frame costs one temporal slice instead of a whole window through the 3D branch. Waypoint predictor: the p outputs → linear → p waypoints (x forward,
 y left, m). Bézier predictor: the p outputs form a (p × h) feature grid → CNN → linear → n+1
 control points.
 """
@@ -13,7 +15,9 @@ import torch
 from torch import nn
 
 from inference_server.models.base import DrivingModel, ModelMetadata
-from inference_server.models.layers import FeatureGridCNN, ImageEncoder, VideoEncoder
+from inference_server.models.layers import FeatureGridCNN, ImageEncoder, StreamingMotion, VideoEncoder
+
+STEM_LAYERS = 3  # the streaming branch reads the image encoder's map after its first three convolutions
 
 
 def extra_calls(metadata: ModelMetadata) -> int:
@@ -33,7 +37,19 @@ class _AdmiralNet(DrivingModel):
         # labels are tens of metres; the linear output is scaled so initial outputs are O(label)
         self.output_scale = float(m.extra.get("output_scale", 1.0))
         self.lstm = nn.LSTM(f, m.hidden_size, batch_first=True)
-        if m.use_3d:
+        self.motion: StreamingMotion | None = None
+        if m.use_3d and m.temporal == "streaming":
+            with torch.no_grad():
+                _, stem = self.encoder.forward_with_stem(torch.zeros(1, 3, m.image_height, m.image_width), STEM_LAYERS)
+            self.motion = StreamingMotion(
+                m.context_length,
+                tuple(stem.shape[1:]),
+                self.p,
+                f,
+                width=int(m.extra.get("stream_width", 64)),
+                bottleneck=int(m.extra.get("conv3d_bottleneck", 32)),
+            )
+        if m.use_3d and self.motion is None:
             self.video = VideoEncoder(
                 m.context_length,
                 m.image_height,
@@ -49,12 +65,24 @@ class _AdmiralNet(DrivingModel):
             nn.init.normal_(self.constants, std=0.1)
 
     def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.encoder(frames)
+        if self.motion is None:
+            return self.encoder(frames)
+        feats, stem = self.encoder.forward_with_stem(frames, STEM_LAYERS)
+        return torch.cat([feats, stem.flatten(1)], dim=1)  # the stem rides in the server's feature cache
 
     def intent(self, features: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
         """(B, C, F) → the (B, p, h) outputs of the p extra LSTM calls."""
+        if self.motion is not None:
+            f = self.encoder.features
+            stems = features[..., f:].reshape(*features.shape[:2], *self.motion.stem_shape)
+            features = features[..., :f]
         _, state = self.lstm(features)
-        extra = self.video(frames) if self.video is not None else self.constants.expand(features.shape[0], -1, -1)
+        if self.video is not None:
+            extra = self.video(frames)
+        else:
+            extra = self.constants.expand(features.shape[0], -1, -1)
+            if self.motion is not None:
+                extra = extra + self.motion(stems)
         y, _ = self.lstm(extra, state)
         return y
 

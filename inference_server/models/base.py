@@ -30,6 +30,9 @@ class ModelMetadata(BaseModel):
 
     architecture: Literal["pilotnet", "cnn_lstm", "waypoint", "bezier"]
     use_3d: bool = False
+    # how the 3D branch sees time: the paper's whole window of raw frames, or our streaming variant (a causal
+    # temporal convolution over per-frame maps that the server caches with each frame's features)
+    temporal: Literal["window", "streaming"] = "window"
     output: Literal["controls", "waypoints", "bezier"]
     model_id: str = ""
     version: str = "0"

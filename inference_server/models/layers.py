@@ -40,6 +40,12 @@ class ImageEncoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.dropout(self.convs(x).flatten(1))
 
+    def forward_with_stem(self, x: torch.Tensor, stem_layers: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+        """The features and the map after the first ``stem_layers`` convolutions (the streaming branch's
+        input: it comes for free with the features, so caching it costs no extra convolution)."""
+        stem = self.convs[:stem_layers](x)
+        return self.dropout(self.convs[stem_layers:](stem).flatten(1)), stem
+
 
 def conv3d_bn_act(cin: int, cout: int, kernel, stride, padding) -> nn.Sequential:
     return nn.Sequential(
@@ -110,6 +116,48 @@ class VideoEncoder(nn.Module):
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         x = frames.permute(0, 2, 1, 3, 4)  # (B, C, 3, H, W) → (B, 3, C, H, W): time stays time
         x = self.convs(x).mean(dim=(3, 4)).flatten(1)
+        x = self.project(x).view(x.shape[0], self.extra_calls, self.bottleneck)
+        return self.expand(x)
+
+
+class StreamingMotion(nn.Module):
+    """Our streaming 3D branch: a causal temporal convolution over per-frame maps cached by the server.
+
+    The paper's branch convolves a whole window of raw frames again for every new frame (≈ 3.3 GMAC).
+    Here the spatial work is the image encoder's first three convolutions, done once per frame and
+    cached with its features; the one temporal convolution spans exactly the C cached maps that end
+    at the newest frame (causal: past and present only) and produces a single time slice, then one
+    spatial convolution, a mean over rows, and the same bottleneck into the LSTM's p extra inputs
+    as the paper's branch (≈ 17 MMAC a frame). ``expand`` starts at zero, so a model warm-started
+    from the no-3D configuration begins exactly where that model was and learns the motion term.
+    """
+
+    def __init__(
+        self,
+        context_length: int,
+        stem_shape: tuple[int, int, int],
+        extra_calls: int,
+        lstm_input: int,
+        width: int = 64,
+        bottleneck: int = 32,
+    ):
+        super().__init__()
+        cin = stem_shape[0]
+        self.stem_shape = stem_shape
+        self.temporal = conv3d_bn_act(cin, width, (context_length, 3, 3), (1, 1, 1), (0, 1, 1))
+        self.spatial = conv_bn_act(width, width * 3 // 2, 3, stride=2, padding=1)
+        with torch.no_grad():
+            out = self.spatial(self.temporal(torch.zeros(1, cin, context_length, *stem_shape[1:])).squeeze(2))
+        self.extra_calls, self.bottleneck = extra_calls, bottleneck
+        self.project = nn.Sequential(nn.Linear(out.shape[1] * out.shape[3], extra_calls * bottleneck), nn.ELU())
+        self.expand = nn.Linear(bottleneck, lstm_input)
+        nn.init.zeros_(self.expand.weight)
+        nn.init.zeros_(self.expand.bias)
+
+    def forward(self, stems: torch.Tensor) -> torch.Tensor:
+        """(B, C, c, h, w) cached maps, oldest first → (B, p, F) LSTM inputs."""
+        x = self.temporal(stems.permute(0, 2, 1, 3, 4)).squeeze(2)  # (B, width, h, w): one time slice
+        x = self.spatial(x).mean(dim=2).flatten(1)
         x = self.project(x).view(x.shape[0], self.extra_calls, self.bottleneck)
         return self.expand(x)
 

@@ -1,4 +1,4 @@
-"""Model registry: the paper's six configurations, building a model from its metadata, loading checkpoints."""
+"""Model registry: the paper's six configurations and our streaming one, building a model from its metadata, loading checkpoints."""
 
 from __future__ import annotations
 
@@ -24,8 +24,17 @@ CONFIGURATIONS: dict[str, dict] = {
     "waypoint_no3d": {"architecture": "waypoint", "output": "waypoints", "use_3d": False, "num_waypoints": 20},
     "bezier": {"architecture": "bezier", "output": "bezier", "use_3d": True, "bezier_order": 7},
     "bezier_no3d": {"architecture": "bezier", "output": "bezier", "use_3d": False, "bezier_order": 7},
+    # ours beside the paper's: the Bézier predictor with a streaming causal 3D branch (layers.StreamingMotion)
+    "bezier_stream3d": {
+        "architecture": "bezier",
+        "output": "bezier",
+        "use_3d": True,
+        "temporal": "streaming",
+        "bezier_order": 7,
+    },
 }
 CONFIGURATION_NAMES: tuple[str, ...] = tuple(CONFIGURATIONS)
+PAPER_CONFIGURATION_NAMES: tuple[str, ...] = CONFIGURATION_NAMES[:6]
 
 _CLASSES = {"pilotnet": PilotNet, "cnn_lstm": CNNLSTM, "waypoint": WaypointPredictor, "bezier": BezierPredictor}
 
@@ -34,6 +43,8 @@ def configuration_name(metadata: ModelMetadata) -> str:
     """The configuration a metadata describes, e.g. ``bezier_no3d``."""
     if metadata.architecture in ("pilotnet", "cnn_lstm"):
         return metadata.architecture
+    if metadata.use_3d and metadata.temporal == "streaming":
+        return metadata.architecture + "_stream3d"
     return metadata.architecture + ("" if metadata.use_3d else "_no3d")
 
 

@@ -12,6 +12,7 @@ from inference_server.models.base import save_checkpoint
 from inference_server.models.layers import SpatialMaxPool
 from inference_server.models.registry import (
     CONFIGURATION_NAMES,
+    PAPER_CONFIGURATION_NAMES,
     build_model,
     configuration_name,
     default_metadata,
@@ -26,6 +27,7 @@ EXPECTED = {
     "waypoint_no3d": (20, 2),
     "bezier": (8, 2),
     "bezier_no3d": (8, 2),
+    "bezier_stream3d": (8, 2),  # ours, beside the paper's six
 }
 
 
@@ -36,6 +38,7 @@ def _window(md, b=2, seed=0):
 
 def test_six_configurations_named():
     assert set(CONFIGURATION_NAMES) == set(EXPECTED)
+    assert PAPER_CONFIGURATION_NAMES == ("pilotnet", "cnn_lstm", "waypoint", "waypoint_no3d", "bezier", "bezier_no3d")
 
 
 @pytest.mark.parametrize("name", CONFIGURATION_NAMES)
