@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import sys
 from pathlib import Path
 
 from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int, unit_float
@@ -205,6 +207,7 @@ def _train(args) -> int:
         val_limit=args.val_limit, resume=args.resume, order=args.order, hidden_size=args.hidden_size,
         extra_calls=args.extra_calls, conv3d_width=args.conv3d_width, num_waypoints=args.num_waypoints,
         dropout=args.dropout, model_id=args.model_id, init=args.init, progress=not args.no_progress,
+        command=shlex.join(["deepracing", *sys.argv[1:]]),
     )  # fmt: skip
     summary = train(cfg)
     summary.pop("history", None)

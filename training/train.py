@@ -70,6 +70,7 @@ class TrainConfig(BaseModel):
         default=8, ge=1, description="windows per run of consecutive windows sharing frames (1 = independent windows)"
     )
     progress: bool = True
+    command: str = Field(default="", description="the command line that ran this recipe, kept in the checkpoint")
 
     @field_validator("data", mode="before")
     @classmethod
@@ -126,6 +127,7 @@ def _metadata(cfg: TrainConfig, ds: LabelledDataset) -> ModelMetadata:
         extra["output_scale"] = float(max(1.0, round(float(np.abs(pos).mean()), 1)))
     if "frame_rate_hz" in m:
         extra["frame_rate_hz"] = float(m["frame_rate_hz"])
+    extra.update({k: float(v) for k, v in m.items() if k.startswith("camera_")})  # for deepracing calibrate
     overrides["extra"] = extra
     # input normalisation: per-channel statistics of (a sample of) the training frames
     ends = ds.window_ends("train", 1)
@@ -354,8 +356,11 @@ def train(cfg: TrainConfig) -> dict:
     recipe = {
         "recipe": f"{cfg.optimizer} lr={cfg.lr} {cfg.schedule} bs={cfg.batch_size} bf16={cfg.bf16}",
         "dataset": str(ds.manifest.get("name", ds.root.name)),
+        "data": " ".join(str(d) for d in cfg.data),
+        "tracks": ",".join(sorted({str(m.get("track", "?")) for m in ds.manifest.get("recording_metadata", [])})),
         "train_windows": len(train_ends),
         "seed": cfg.seed,
+        **({"command": cfg.command} if cfg.command else {}),
     }
     model.metadata = metadata.model_copy(update={"training": {**metadata.training, **recipe}})
     log_path = out / "log.csv"

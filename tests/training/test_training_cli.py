@@ -31,6 +31,13 @@ def test_pipeline_smoke(tmp_path):
             "--batch-size", "8", "--no-progress")  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert (tr / "best.pt").is_file() and (tr / "last.pt").is_file() and (tr / "log.csv").is_file()
+    from inference_server.models.base import read_metadata
+
+    recipe = read_metadata(tr / "best.pt").training  # the checkpoint names its data and the command that made it
+    assert recipe["command"] == (
+        f"deepracing train bezier_no3d --data {ds} --out {tr} --epochs 1 --train-limit 16 --batch-size 8 --no-progress"
+    )
+    assert recipe["data"] == str(ds) and recipe["tracks"] == "builtin"
     r = run("evaluate-openloop", str(tr / "best.pt"), "--data", str(ds), "--out", str(ev), "--limit", "32",
             "--no-progress")  # fmt: skip
     assert r.returncode == 0, r.stderr
