@@ -3,6 +3,7 @@
 ``POST /v1/predict`` takes one window of C images as multipart PNG/JPEG files, as a binary window of
 frame_codec frames (``application/x-deepracing-window``) or as a ``.npy`` array (``application/x-npy``,
 (C, H, W, 3) uint8 or float in [0, 255]); every error is JSON ``{"error": {"code", "message"}}``.
+``/docs`` is Swagger UI served from the files of the ``swagger-ui-bundle`` package (no CDN: it works offline).
 """
 
 from __future__ import annotations
@@ -137,7 +138,10 @@ def build_app(service: Any) -> FastAPI:
         "in the car's frame and a sampled trajectory. Zenoh clients use the same model through "
         "deepracing/v1/<car>/predict.",
         responses={401: {"model": ErrorResponse}, 413: {"model": ErrorResponse}},
+        docs_url=None,  # FastAPI's own pages load Swagger UI / ReDoc from a CDN: blank on an offline host
+        redoc_url=None,
     )
+    _mount_docs(app)
     started = time.monotonic()
 
     @app.exception_handler(HTTPError)
@@ -290,6 +294,40 @@ def build_app(service: Any) -> FastAPI:
         return PredictResponse(**resp)
 
     return app
+
+
+DOCS_STATIC = "/docs-static"
+
+
+def _mount_docs(app: FastAPI) -> None:
+    """``/docs`` from local files; without ``swagger-ui-bundle`` installed, a plain page that says so."""
+    from fastapi.openapi.docs import get_swagger_ui_html
+    from fastapi.responses import HTMLResponse
+
+    try:
+        from swagger_ui_bundle import swagger_ui_path
+    except ImportError:
+        swagger_ui_path = None
+    if swagger_ui_path is not None:
+        from starlette.staticfiles import StaticFiles
+
+        app.mount(DOCS_STATIC, StaticFiles(directory=str(swagger_ui_path)), name="docs-static")
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        if swagger_ui_path is None:
+            return HTMLResponse(
+                "<!doctype html><title>DeepRacing API</title><p>Swagger UI needs the <code>swagger-ui-bundle</code> "
+                'package (pip install "deepracing[server]"); the OpenAPI document is at '
+                '<a href="/openapi.json">/openapi.json</a>.</p>'
+            )
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url,
+            title=f"{app.title} — API",
+            swagger_js_url=f"{DOCS_STATIC}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_STATIC}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_STATIC}/favicon-32x32.png",
+        )
 
 
 class HttpServer:
