@@ -18,7 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 from torch import nn
 
-from inference_server.engine import warnings_as_log
+from inference_server.build_warnings import warnings_as_log
 from inference_server.models.layers import VideoEncoder
 from inference_server.video_halves import HalfColumnSum, HalvesPlan, combine_halves
 
