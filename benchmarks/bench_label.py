@@ -22,7 +22,7 @@ import numpy as np
 
 from protocol import bezier
 from training.collect import CollectConfig, collect
-from training.label import _rotations, _telemetry_arrays, label, split_segments
+from training.label import ego_rotations, label, split_segments, telemetry_arrays
 
 
 def label_math(recording: Path, frames: int, horizon: float = 1.4, k: int = 60) -> dict[str, float]:
@@ -34,13 +34,13 @@ def label_math(recording: Path, frames: int, horizon: float = 1.4, k: int = 60) 
     from training.label import label_segment
 
     rec = open_recording(recording)
-    seg = max(split_segments(_telemetry_arrays(rec)), key=lambda s: len(s.t))
+    seg = max(split_segments(telemetry_arrays(rec)), key=lambda s: len(s.t))
     dts = np.linspace(0.0, horizon, k)
     A = np.asarray(bezier.bernstein_matrix(k, 7))
 
     def per_frame(times: np.ndarray) -> np.ndarray:
         spline = CubicSpline(seg.t, seg.position, axis=0)
-        slerp = Slerp(seg.t, _rotations(seg.forward, seg.right))
+        slerp = Slerp(seg.t, ego_rotations(seg.forward, seg.right))
         out = np.empty((len(times), 8, 2))
         for j, t in enumerate(times):
             r = slerp([t]).as_matrix()[0][:, :2]
@@ -54,7 +54,7 @@ def label_math(recording: Path, frames: int, horizon: float = 1.4, k: int = 60) 
 
     def whole_segment(times: np.ndarray) -> np.ndarray:
         spline = CubicSpline(seg.t, seg.position, axis=0)
-        axes = Slerp(seg.t, _rotations(seg.forward, seg.right))(times).as_matrix()[:, :, :2]
+        axes = Slerp(seg.t, ego_rotations(seg.forward, seg.right))(times).as_matrix()[:, :, :2]
         tt = (times[:, None] + dts[None, :]).ravel()
         rel = spline(tt).reshape(len(times), k, 3) - spline(times)[:, None, :]
         pos = np.einsum("nkd,nde->nke", rel, axes)

@@ -265,11 +265,9 @@ class RecordingWriter:
         return ch
 
     def _finalize_chunk(self) -> None:
-        """Close the open chunk and hand it to the OS so a crash loses at most this interval."""
-        finalize = getattr(self._mcap, "_Writer__finalize_chunk", None)
-        if finalize is not None:  # mcap's Writer has no public "flush chunk"; its private one is stable since 1.0
-            finalize()
-        self._file.flush()
+        """Close the open chunk and hand it to the OS so a crash loses at most this interval
+        (``Writer.flush``, mcap ≥ 1.5: ends the chunk in progress, writes it and flushes the file)."""
+        self._mcap.flush()
 
     def _run(self) -> None:
         last_flush = time.monotonic()

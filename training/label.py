@@ -38,7 +38,8 @@ class PoseTrack:
     session_uid: np.ndarray  # (M,)
 
 
-def _telemetry_arrays(rec) -> PoseTrack | None:
+def telemetry_arrays(rec) -> PoseTrack | None:
+    """The ego pose track of a recording from its telemetry channel, or None where it has none."""
     rows = []
     for t in rec.telemetry():
         p, f, r = t.position, t.forward, t.right
@@ -121,7 +122,7 @@ def clock_fit(track: PoseTrack) -> tuple[int, float, float]:
     return ref, a, b
 
 
-def _rotations(forward: np.ndarray, right: np.ndarray):
+def ego_rotations(forward: np.ndarray, right: np.ndarray):
     """Proper rotations whose columns are ego x (forward), ego y (left), and their cross product."""
     from scipy.spatial.transform import Rotation
 
@@ -142,7 +143,7 @@ def label_segment(
     from scipy.spatial.transform import RotationSpline
 
     spline = CubicSpline(t, pos, axis=0)
-    rots = RotationSpline(t, _rotations(fwd, right))
+    rots = RotationSpline(t, ego_rotations(fwd, right))
     ego = rots(frame_t).as_matrix()  # (N, 3, 3) columns: forward, left, up (world)
     axes = ego[:, :, :2]  # (N, 3, 2)
     times = frame_t[:, None] + np.linspace(0.0, horizon_s, num_points)[None, :]  # (N, K)
@@ -173,7 +174,7 @@ def label_recording(
 
     try:
         rec = open_recording(path)
-        track = _telemetry_arrays(rec) or _datagram_arrays(rec)
+        track = telemetry_arrays(rec) or _datagram_arrays(rec)
     except RecordingError as exc:
         raise UsageError(str(exc)) from None
     if track is None:
@@ -242,6 +243,22 @@ def label_recording(
     return out
 
 
+CAMERA_KEYS = ("camera_hfov_deg", "camera_pitch_deg", "camera_height_m")
+
+
+def shared_camera(metadata: list[dict]) -> dict[str, float]:
+    """The rendering camera (``camera_*`` recording metadata) if every recording names the same one."""
+    out = {}
+    for key in CAMERA_KEYS:
+        values = {m.get(key) for m in metadata}
+        if len(values) == 1 and None not in values:
+            try:
+                out[key] = float(values.pop())
+            except ValueError:
+                continue
+    return out
+
+
 def label(
     recordings: list[Path],
     out_dir: Path,
@@ -296,6 +313,7 @@ def label(
         if len(st) > 1:
             rates.append(1.0 / float(np.median(np.diff(st))))
     manifest = {
+        **shared_camera([r["metadata"] for r in per]),
         "name": out_dir.name,
         "recordings": names,
         "recording_frames": [len(r["frames"]) for r in per],

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from protocol.f1.capture import CaptureStats, read_capture
-from protocol.f1.packet import _TABLES, Layout, Rejection, RejectionKind, decode, layout, packet_to_python
+from protocol.f1.packet import Layout, Rejection, RejectionKind, decode, format_layouts, layout, packet_to_python
 from protocol.f1.spec import PacketId
 
 Key = tuple[int, int]
@@ -144,7 +144,7 @@ def decode_capture(source: str | Path | Iterable[bytes] | Iterable[tuple[float, 
     valid = np.zeros(n, bool)
     groups: dict[Key, np.ndarray] = {}
     for f in np.unique(fmt).tolist():
-        table = _TABLES.get(f)
+        table = format_layouts(f)
         if table is None:
             continue
         rows = np.flatnonzero(fmt == f)

@@ -266,7 +266,10 @@ def _wrap(lay: Layout, buffer: Buffer) -> Packet:
     return pkt
 
 
-class _Table:
+class FormatLayouts:
+    """One packet format's header geometry and its layouts by packet id: what a decoder needs to
+    sort datagrams of that format (batch.py groups whole captures by it)."""
+
     __slots__ = ("header_size", "layouts", "packet_format", "pid_offset")
 
     def __init__(self, fmt: int) -> None:
@@ -281,7 +284,12 @@ class _Table:
             self.layouts[int(pid)] = lay
 
 
-_TABLES: dict[int, _Table] = {fmt: _Table(fmt) for fmt in FORMATS}
+_TABLES: dict[int, FormatLayouts] = {fmt: FormatLayouts(fmt) for fmt in FORMATS}
+
+
+def format_layouts(packet_format: int) -> FormatLayouts | None:
+    """The header geometry and layouts of a packet format, or None if it is not one we decode."""
+    return _TABLES.get(packet_format)
 
 
 def layout(packet_format: int, packet_id: int) -> Layout:

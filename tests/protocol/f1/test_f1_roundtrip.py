@@ -49,7 +49,7 @@ def test_plausible_headers_with_random_bodies_never_raise(fmt: int, pid: int, ta
     try:
         lay = f1.layout(fmt, pid)
     except KeyError:
-        if len(data) >= f1.packet._TABLES[fmt].header_size:
+        if len(data) >= f1.packet.format_layouts(fmt).header_size:
             assert result.kind is f1.RejectionKind.UNKNOWN_PACKET_ID
         return
     if len(data) == lay.size:
@@ -225,7 +225,7 @@ def test_streaming_view_is_zero_copy_and_fast_reads_agree_with_numpy() -> None:
 def test_fast_table_agrees_with_the_checked_path(lay: f1.Layout) -> None:
     """The byte-indexed table must accept exactly the datagrams the step-by-step checks accept."""
     base = bytearray(f1.encode(f1.new_packet(lay.packet_format, lay.packet_id)))
-    pid_offset = f1.packet._TABLES[lay.packet_format].pid_offset
+    pid_offset = f1.packet.format_layouts(lay.packet_format).pid_offset
     free = 6 if pid_offset == 5 else 5  # the byte next to the packet id that the id does not use
     for value in range(256):  # session_uid's low byte (2019-2022) / packet_version (2023+)
         raw = bytearray(base)
