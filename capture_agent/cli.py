@@ -30,6 +30,12 @@ def _agent_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--frame-size", metavar="WxH", help="model input size (default 200x66)")
     p.add_argument("--roi", metavar="X,Y,W,H", help="crop this region of the source before resizing")
+    p.add_argument(
+        "--allow-aspect-mismatch",
+        action="store_true",
+        default=None,
+        help="accept a --roi of another aspect than the model input",
+    )
     enc = p.add_mutually_exclusive_group()
     enc.add_argument("--jpeg", dest="encoding", action="store_const", const="jpeg", help="publish/record JPEG frames")
     enc.add_argument("--raw", dest="encoding", action="store_const", const="raw", help="raw RGB frames (default)")
@@ -89,6 +95,7 @@ _PLAIN = (
     "frame_source",
     "frame_size",
     "roi",
+    "allow_aspect_mismatch",
     "encoding",
     "jpeg_quality",
     "rate_hz",

@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from capture_agent.joystick.base import Calibration
@@ -29,6 +29,9 @@ class AgentSettings(LayeredSettings):
         description="sim:INSTANCE | screen[:MONITOR] | window:TITLE | video:PATH | images:DIR | none",
     )
     frame_size: str = Field(default="200x66", description="model input WxH")
+    allow_aspect_mismatch: bool = Field(
+        default=False, description="accept a roi whose aspect is off the model input's by more than 3 %"
+    )
     roi: str | None = Field(default=None, description="crop X,Y,W,H in source pixels before resizing")
     encoding: Literal["raw", "jpeg"] = "raw"
     jpeg_quality: int = Field(default=90, ge=10, le=100)
@@ -100,9 +103,13 @@ class AgentSettings(LayeredSettings):
 
     @field_validator("roi")
     @classmethod
-    def _roi(cls, v: str | None) -> str | None:
+    def _roi(cls, v: str | None, info: ValidationInfo) -> str | None:
         if v is not None:
-            Roi.parse(v)
+            roi = Roi.parse(v)
+            if "frame_size" in info.data:  # a bad frame_size is reported on its own
+                from capture_agent.calibrate import check_aspect
+
+                check_aspect(roi, parse_size(info.data["frame_size"]), bool(info.data.get("allow_aspect_mismatch")))
         return v
 
     @property

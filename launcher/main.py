@@ -19,6 +19,8 @@ COMMANDS: dict[str, str] = {
     "demo": "launcher.demo",
     "router": "launcher.router",
     "certs": "launcher.certs",
+    "calibrate": "launcher.calibrate",
+    "predict": "launcher.predict",
     "sim": "simulator.cli",
     "agent": "capture_agent.cli",
     "record": "capture_agent.cli",
