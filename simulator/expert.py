@@ -16,9 +16,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from protocol.pure_pursuit import select_lookahead, steering_angle
 from simulator.geometry import ClosedCurve
+from simulator.state import SimState
 from simulator.track import Track
 from simulator.vehicle import G, VehicleConfig
-from simulator.world import SimState, Simulator
+from simulator.world import Simulator
 
 
 class ExpertConfig(BaseModel):

@@ -17,9 +17,36 @@ import math
 
 import cv2
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
+from simulator.state import SimState
 from simulator.track import Track
-from simulator.world import CameraConfig, LookConfig, SimState
+
+
+class CameraConfig(BaseModel):
+    """The driver's-eye camera (a pinhole looking along the car's heading)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    fov_deg: float = Field(80.0, gt=10, lt=170, description="horizontal field of view")
+    height_m: float = Field(1.0, gt=0.1, description="eye height above the ground")
+    pitch_deg: float = Field(-2.0, description="camera pitch, negative looks down")
+    forward_m: float = Field(-0.4, description="eye position ahead of the centre of gravity")
+    width: int = Field(1280, gt=0)
+    height: int = Field(720, gt=0)
+    view_distance_m: float = Field(400.0, gt=10)
+
+
+class LookConfig(BaseModel):
+    """Colour/lighting variation for data diversity; jitter is drawn from the simulator's seed."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    brightness: float = Field(1.0, gt=0, description="overall brightness multiplier")
+    colour_jitter: float = Field(0.0, ge=0, le=0.5, description="± relative random tint per palette colour")
+    sky_rgb: tuple[int, int, int] = (110, 160, 225)
+    show_cockpit: bool = True
+
 
 _SHIFT = 4
 _SCALE = 1 << _SHIFT

@@ -17,8 +17,8 @@ import numpy as np
 
 from protocol import f1
 from protocol.errors import UsageError
+from simulator.state import SimState
 from simulator.track import Track
-from simulator.world import SimState
 
 # F1 2019 track ids of the circuits we have files for (−1 = unknown track).
 _TRACK_IDS = {"australia": 0, "melbourne": 0, "spain": 4, "catalunya": 4}

@@ -10,38 +10,18 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from simulator.render import CameraConfig, LookConfig, Renderer
+from simulator.state import SimState
 from simulator.track import Track, load_track
+from simulator.udp import TelemetryEncoder
 from simulator.vehicle import Vehicle, VehicleConfig, VehicleState
 
-
-class CameraConfig(BaseModel):
-    """The driver's-eye camera (a pinhole looking along the car's heading)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    fov_deg: float = Field(80.0, gt=10, lt=170, description="horizontal field of view")
-    height_m: float = Field(1.0, gt=0.1, description="eye height above the ground")
-    pitch_deg: float = Field(-2.0, description="camera pitch, negative looks down")
-    forward_m: float = Field(-0.4, description="eye position ahead of the centre of gravity")
-    width: int = Field(1280, gt=0)
-    height: int = Field(720, gt=0)
-    view_distance_m: float = Field(400.0, gt=10)
-
-
-class LookConfig(BaseModel):
-    """Colour/lighting variation for data diversity; jitter is drawn from the simulator's seed."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    brightness: float = Field(1.0, gt=0, description="overall brightness multiplier")
-    colour_jitter: float = Field(0.0, ge=0, le=0.5, description="± relative random tint per palette colour")
-    sky_rgb: tuple[int, int, int] = (110, 160, 225)
-    show_cockpit: bool = True
+# CameraConfig and LookConfig live with the renderer, SimState in state.py; here as parts of SimConfig and results
+__all__ = ["CameraConfig", "LookConfig", "SimConfig", "SimState", "Simulator"]
 
 
 class SimConfig(BaseModel):
@@ -57,41 +37,6 @@ class SimConfig(BaseModel):
     look: LookConfig = Field(default_factory=LookConfig)
 
 
-@dataclass(frozen=True, slots=True)
-class SimState:
-    """A snapshot of the car after a step (world frame: x, z ground, y up; SI units)."""
-
-    time: float
-    frame: int
-    position: np.ndarray  # (3,) x, y, z
-    velocity: np.ndarray  # (3,)
-    forward: np.ndarray  # (3,) unit
-    right: np.ndarray  # (3,) unit
-    yaw: float  # heading angle atan2(forward_z, forward_x), rad (a left turn decreases it)
-    yaw_rate: float  # rad/s, + turning left
-    speed: float
-    vx: float
-    vy: float
-    steer: float  # commanded, −1..1, +1 = full left
-    steer_angle: float  # front wheels, rad, +left
-    throttle: float  # actuator 0..1
-    brake: float
-    gear: int
-    rpm: float
-    g_lat: float
-    g_lon: float
-    lap: int  # 1-based current lap
-    lap_distance: float  # m along the centre line from the start line
-    total_distance: float  # unwrapped progress since reset (m)
-    lap_time: float  # s since the current lap started
-    last_lap_time: float  # s, 0 before the first completed lap
-    lap_times: tuple[float, ...] = field(default=())
-
-    @property
-    def xz(self) -> np.ndarray:
-        return self.position[[0, 2]]
-
-
 class Simulator:
     """One car on one track. See the ``simulator`` package docstring for the API tour."""
 
@@ -103,8 +48,8 @@ class Simulator:
         self.vehicle = Vehicle(self.config.vehicle, self.config.physics_hz)
         self.substeps = max(1, round(self.config.physics_hz / self.config.frame_rate))
         self.dt = 1.0 / self.config.frame_rate
-        self._renderers: dict[tuple[int, int], object] = {}
-        self._udp = None
+        self._renderers: dict[tuple[int, int], Renderer] = {}
+        self._udp: TelemetryEncoder | None = None
         self.reset()
 
     # ------------------------------------------------------------------ control
@@ -256,8 +201,6 @@ class Simulator:
 
     def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
         """The driver's view as RGB uint8 (height, width, 3); default size from the camera config."""
-        from simulator.render import Renderer
-
         w = width or self.config.camera.width
         h = height or self.config.camera.height
         r = self._renderers.get((w, h))
@@ -265,12 +208,10 @@ class Simulator:
             cam = self.config.camera.model_copy(update={"width": w, "height": h})
             r = Renderer(self.track, cam, self.config.look, seed=self.seed)
             self._renderers[(w, h)] = r
-        return r.render(self._state)  # type: ignore[attr-defined]
+        return r.render(self._state)
 
     def telemetry_datagrams(self, packet_format: int = 2019) -> list[bytes]:
         """The game's UDP packets for the current frame (motion, lap data, car telemetry, session)."""
-        from simulator.udp import TelemetryEncoder
-
         if self._udp is None or self._udp.packet_format != packet_format:
             self._udp = TelemetryEncoder(
                 self.track,
