@@ -146,11 +146,15 @@ class _MetadataOnly(pickle.Unpickler):
 
     def find_class(self, module: str, name: str):
         if (module, name) == ("collections", "OrderedDict"):
-            return dict
+            return _Dict  # a state dict: its ``_metadata`` attribute is set on it
         return _stub
 
     def persistent_load(self, pid):  # tensor storages
         return None
+
+
+class _Dict(dict):
+    pass
 
 
 def _stub(*args, **kwargs) -> None:

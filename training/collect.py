@@ -72,6 +72,16 @@ def session_variation(cfg: CollectConfig, index: int) -> dict:
     return {"lateral_offset_m": offset, **draw_session_look(rng, cfg.speed_min, cfg.speed_max, cfg.colour_jitter)}
 
 
+def camera_metadata(camera) -> dict[str, str]:
+    """The rendering camera, as recording metadata: labelling carries it into the dataset and training
+    into the checkpoint's ``extra``, where ``deepracing calibrate`` finds the view the model learned."""
+    return {
+        "camera_hfov_deg": str(camera.fov_deg),
+        "camera_pitch_deg": str(camera.pitch_deg),
+        "camera_height_m": str(camera.height_m),
+    }
+
+
 def _telemetry_from_datagrams(tracker, f1, datagrams, recv_ns):
     out = []
     for d in datagrams:
@@ -110,6 +120,7 @@ def collect_session(cfg: CollectConfig, index: int, bar=None) -> dict:
         "source": "deepracing collect",
         "track": cfg.track,
         "frame_rate_hz": str(cfg.sim_rate / steps_per_frame),
+        **camera_metadata(sim.config.camera),
         **{k: str(v) for k, v in var.items()},
     }
     st = sim.reset(progress=var["start_fraction"] * track.length, speed=None)

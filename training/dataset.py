@@ -156,6 +156,9 @@ class LabelledDataset:
         val = [int(v + rec_off[i]) for i, p in enumerate(parts) for v in p.val_recordings()]
         manifest = {
             **{k: first[k] for k in (*_COMPATIBLE, "label_times", "frame_rate_hz", "format_version") if k in first},
+            **{
+                k: v for k, v in first.items() if k.startswith("camera_") and all(p.manifest.get(k) == v for p in parts)
+            },
             "name": "+".join(str(p.manifest.get("name", p.root.name)) for p in parts),
             "parts": [str(p.root) for p in parts],
             "recordings": [r for p in parts for r in p.manifest.get("recordings", [])],

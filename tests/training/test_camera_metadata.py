@@ -1,0 +1,35 @@
+"""The rendering camera travels collect → label → train into the checkpoint's ``extra``, where
+``deepracing calibrate`` reads it (without torch)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from capture_agent.calibrate import model_camera, read_checkpoint_metadata
+from simulator.world import CameraConfig
+from training.collect import CollectConfig, collect
+from training.dataset import LabelledDataset
+from training.label import label
+from training.train import TrainConfig, _metadata
+
+
+def test_camera_reaches_the_checkpoint_metadata(tmp_path: Path) -> None:
+    cam = CameraConfig()
+    expected = {"camera_hfov_deg": cam.fov_deg, "camera_pitch_deg": cam.pitch_deg, "camera_height_m": cam.height_m}
+    rec = tmp_path / "rec"
+    out = collect(CollectConfig(out=rec, sessions=2, seconds=3.0, perturb_every_s=0, progress=False))
+    manifest = label([Path(s["path"]) for s in out["sessions"]], tmp_path / "ds", progress=False)
+    assert {k: manifest[k] for k in expected} == expected
+    # two datasets of one camera trained together keep it
+    label([Path(out["sessions"][0]["path"])], tmp_path / "ds2", progress=False)
+    ds = LabelledDataset.open_all([tmp_path / "ds", tmp_path / "ds2"])
+    assert {k: ds.manifest[k] for k in expected} == expected
+    meta = _metadata(TrainConfig(model="bezier_no3d", data=[tmp_path / "ds"]), ds)
+    assert {k: meta.extra[k] for k in expected} == expected
+    # and calibrate's torch-free reader finds them in a saved checkpoint, with nothing assumed
+    from inference_server.models.base import save_checkpoint
+    from inference_server.models.registry import build_model
+
+    save_checkpoint(tmp_path / "m.pt", build_model(meta))
+    cam_read, notes = model_camera(read_checkpoint_metadata(tmp_path / "m.pt"))
+    assert (cam_read.hfov_deg, cam_read.pitch_deg, cam_read.eye_height_m, notes) == (80.0, -2.0, 1.0, [])
