@@ -19,6 +19,13 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# How long a silent link lives (Zenoh's default: 10 s). A cut link that outlives its lease is closed
+# and the client reconnects (``connect.retry``) as soon as the network is back; one that does not
+# waits for TCP's retransmission backoff, which after a 3 s cut resumed driving 1.55–1.6 s after the
+# link came back (tests/launcher/test_multihost_netns.py; docs/deployment.md).
+LEASE_MS = 1000
+KEEP_ALIVES_PER_LEASE = 4
+RETRY_MAX_MS = 250  # reconnect attempts at most this far apart (they fail at once while the route is down)
 # how long a peer that runs as a client (it listens nowhere) waits for its hub when it opens
 HUB_WAIT_MS = 30_000
 
@@ -138,6 +145,11 @@ class ZenohSettings(BaseModel):
     multicast_scouting: bool = False
     connect_timeout_ms: int = Field(default=2000, ge=-1, description="-1: wait forever for the first connection")
     shared_memory: bool = True
+    lease_ms: int = Field(
+        default=LEASE_MS,
+        ge=200,
+        description="a link silent this long is dead: closed, then reconnected when the network returns",
+    )
     tls: ZenohTls | None = Field(default=None, description="certificates for tls/ endpoints (and mutual TLS)")
     access_control: dict[str, Any] | None = Field(
         default=None, description="Zenoh's access_control section as is (normally only on the router)"
@@ -183,11 +195,16 @@ class ZenohSettings(BaseModel):
                 timeout = max(timeout, HUB_WAIT_MS)
             cfg["connect"] = {"endpoints": self.connect, "timeout_ms": timeout}
             # keep retrying a lost peer quickly so a restarted server is found again
-            cfg["connect"]["retry"] = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+            cfg["connect"]["retry"] = {
+                "period_init_ms": 100,
+                "period_max_ms": RETRY_MAX_MS,
+                "period_increase_factor": 2,
+            }
         # always explicit: an absent list means Zenoh's default, a random port on every interface
         cfg["listen"] = {"endpoints": self.listen}
+        cfg["transport"]["link"] = {"tx": {"lease": self.lease_ms, "keep_alive": KEEP_ALIVES_PER_LEASE}}
         if self.tls is not None:
-            cfg["transport"]["link"] = {"tls": self.tls.to_config()}
+            cfg["transport"]["link"]["tls"] = self.tls.to_config()
         if self.access_control is not None:
             cfg["access_control"] = {"enabled": True, **self.access_control}
         return json.dumps(cfg)

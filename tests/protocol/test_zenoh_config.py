@@ -87,3 +87,19 @@ def test_tls_settings_reach_the_config_and_incomplete_ones_are_named():
         ZenohTls(cert="h.pem", key="h.key", mtls=True)
     with pytest.raises(ValidationError, match="tls/ listen endpoint needs"):
         ZenohSettings(listen=["tls/127.0.0.1:7448"], tls=ZenohTls(ca="ca.pem"))
+
+
+def test_a_dead_link_is_closed_after_the_lease_and_reconnects_quickly():
+    """A cut link outliving the lease is closed and redialled within RETRY_MAX_MS once the route is back
+    (with Zenoh's 10 s lease a 3 s cut waited on TCP's backoff: driving resumed 1.6 s after the link)."""
+    from protocol.zenoh_config import LEASE_MS, RETRY_MAX_MS
+
+    cfg = json.loads(ZenohSettings(connect=["tcp/127.0.0.1:7447"]).to_json5())
+    assert cfg["transport"]["link"]["tx"] == {"lease": LEASE_MS, "keep_alive": 4}
+    assert cfg["connect"]["retry"]["period_max_ms"] == RETRY_MAX_MS < LEASE_MS
+    parsed = zenoh.Config.from_json5(json.dumps(cfg))
+    assert json.loads(parsed.get_json("transport/link/tx/lease")) == LEASE_MS
+    own = json.loads(ZenohSettings(lease_ms=5000).to_json5())["transport"]["link"]["tx"]["lease"]
+    assert own == 5000
+    with pytest.raises(ValidationError):
+        ZenohSettings(lease_ms=50)
