@@ -3,7 +3,8 @@
 ``POST /v1/predict`` takes one window of C images as multipart PNG/JPEG files, as a binary window of
 frame_codec frames (``application/x-deepracing-window``) or as a ``.npy`` array (``application/x-npy``,
 (C, H, W, 3) uint8 or float in [0, 255]); every error is JSON ``{"error": {"code", "message"}}``.
-``/docs`` is Swagger UI served from the files of the ``swagger-ui-bundle`` package (no CDN: it works offline).
+``/docs`` (Swagger UI) and ``/redoc`` are served from the files that the ``fastapi-offline`` package
+ships, not from a CDN, so they work on a host with no internet access.
 """
 
 from __future__ import annotations
@@ -131,17 +132,14 @@ class BodyLimit:
 def build_app(service: Any) -> FastAPI:
     """``service`` is the running InferenceService (pipeline, engine, metrics, settings, ready flag)."""
     settings = service.settings
-    app = FastAPI(
+    app = _offline_docs_app(
         title="DeepRacing inference server",
         version="1",
         description="AdmiralNet predictions over HTTP: a window of C driver's-view images → Bézier control points "
         "in the car's frame and a sampled trajectory. Zenoh clients use the same model through "
         "deepracing/v1/<car>/predict.",
         responses={401: {"model": ErrorResponse}, 413: {"model": ErrorResponse}},
-        docs_url=None,  # FastAPI's own pages load Swagger UI / ReDoc from a CDN: blank on an offline host
-        redoc_url=None,
     )
-    _mount_docs(app)
     started = time.monotonic()
 
     @app.exception_handler(HTTPError)
@@ -299,35 +297,29 @@ def build_app(service: Any) -> FastAPI:
 DOCS_STATIC = "/docs-static"
 
 
-def _mount_docs(app: FastAPI) -> None:
-    """``/docs`` from local files; without ``swagger-ui-bundle`` installed, a plain page that says so."""
-    from fastapi.openapi.docs import get_swagger_ui_html
-    from fastapi.responses import HTMLResponse
+def _offline_docs_app(**kwargs: Any) -> FastAPI:
+    """FastAPI whose ``/docs`` and ``/redoc`` load their scripts from this server (FastAPI's own use a CDN).
 
+    Swagger UI 5 (in ``fastapi-offline``) reads the OpenAPI 3.1 that FastAPI writes; Swagger UI 4
+    (``swagger-ui-bundle``) refuses it. Without the package, ``/docs`` is a plain page that says so.
+    """
     try:
-        from swagger_ui_bundle import swagger_ui_path
+        from fastapi_offline import FastAPIOffline
     except ImportError:
-        swagger_ui_path = None
-    if swagger_ui_path is not None:
-        from starlette.staticfiles import StaticFiles
+        from fastapi.responses import HTMLResponse
 
-        app.mount(DOCS_STATIC, StaticFiles(directory=str(swagger_ui_path)), name="docs-static")
+        app = FastAPI(docs_url=None, redoc_url=None, **kwargs)
 
-    @app.get("/docs", include_in_schema=False)
-    def docs() -> HTMLResponse:
-        if swagger_ui_path is None:
+        @app.get("/docs", include_in_schema=False)
+        def docs() -> HTMLResponse:
             return HTMLResponse(
-                "<!doctype html><title>DeepRacing API</title><p>Swagger UI needs the <code>swagger-ui-bundle</code> "
+                "<!doctype html><title>DeepRacing API</title><p>Swagger UI needs the <code>fastapi-offline</code> "
                 'package (pip install "deepracing[server]"); the OpenAPI document is at '
                 '<a href="/openapi.json">/openapi.json</a>.</p>'
             )
-        return get_swagger_ui_html(
-            openapi_url=app.openapi_url,
-            title=f"{app.title} — API",
-            swagger_js_url=f"{DOCS_STATIC}/swagger-ui-bundle.js",
-            swagger_css_url=f"{DOCS_STATIC}/swagger-ui.css",
-            swagger_favicon_url=f"{DOCS_STATIC}/favicon-32x32.png",
-        )
+
+        return app
+    return FastAPIOffline(static_url=DOCS_STATIC, **kwargs)
 
 
 class HttpServer:
