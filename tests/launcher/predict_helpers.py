@@ -32,7 +32,7 @@ class Server:
     proc: subprocess.Popen
     out: list[str]
     url: str
-    zenoh: str
+    zenoh: str | None
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -44,9 +44,10 @@ class Server:
                 self.proc.wait(5)
 
 
-def start_server(extra: list[str], zenoh_listen: str, timeout_s: float = 180.0) -> Server:
+def start_server(extra: list[str], zenoh_listen: str | None, timeout_s: float = 180.0) -> Server:
     """``deepracing server`` with the shipped checkpoint; returns once it prints ``ready`` (its HTTP URL parsed)."""
-    argv = [*CLI, "server", "--checkpoint", str(CHECKPOINT), "--http-port", "0", "--listen", zenoh_listen]
+    argv = [*CLI, "server", "--checkpoint", str(CHECKPOINT), "--http-port", "0"]
+    argv += ["--listen", zenoh_listen] if zenoh_listen else []
     argv += ["--token", TOKEN, "--accel", "eager", "--threads", "1", "--warmup-iters", "1", "--status-interval", "0"]
     proc = subprocess.Popen(
         [*argv, *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
+import time
 
 import cv2
 import numpy as np
@@ -23,7 +25,7 @@ from protocol.predict_client import (
     load_images,
     read_video,
 )
-from tests.launcher.cli_helpers import run_cli
+from tests.launcher.cli_helpers import CLI, run_cli
 from tests.launcher.predict_helpers import TOKEN, de_casteljau, free_port, server_api, start_server, window
 
 
@@ -156,3 +158,54 @@ def test_client_imports_no_torch_server_or_other_roles():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_through_the_secure_router_an_observer_may_query_and_a_cars_agent_may_not(tmp_path):
+    """``deepracing router`` with mutual TLS and the fleet ACL between the client and the server."""
+    pki = tmp_path / "pki"
+    made = run_cli("certs", str(pki), "router", "server-gpu0", "observer", "agent-A", timeout=60)
+    assert made.returncode == 0, made.stderr
+
+    def tls(cn: str) -> list[str]:
+        return ["--zenoh-ca", str(pki / "ca.pem"), "--zenoh-cert", str(pki / f"{cn}.pem"), "--zenoh-key", str(pki / f"{cn}.key"), "--zenoh-mtls"]  # fmt: skip
+
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router_argv = [*CLI, "router", "--listen", ep, *tls("router"), "--cars", "A", "--servers", "gpu0", "--observers", "observer"]  # fmt: skip
+    router = subprocess.Popen(router_argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rout: list[str] = []
+    threading.Thread(target=lambda: rout.extend(iter(router.stdout.readline, "")), daemon=True).start()
+    srv = None
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any("access control on" in ln for ln in rout):
+            assert router.poll() is None, rout
+            time.sleep(0.05)
+        srv = start_server(["--name", "gpu0", "--mode", "client", "--connect", ep, *tls("server-gpu0")], None)
+        images = window(7)
+        expect = np.array(server_api(srv.url, images)["control_points"])
+        cred = {"ca": pki / "ca.pem", "cert": pki / "observer.pem", "key": pki / "observer.key"}
+        got, deadline = None, time.monotonic() + 30  # until the server's queryable has reached the router
+        with ZenohPredictClient(ep, car="A", token=TOKEN, timeout_s=2, **cred) as client:
+            while got is None and time.monotonic() < deadline:
+                try:
+                    got = client.predict(images)
+                except PredictError as exc:
+                    assert exc.code == "no_reply", exc
+        assert got is not None, "the observer's query was never answered"
+        np.testing.assert_array_equal(got.control_points, expect)
+        agent = {"ca": pki / "ca.pem", "cert": pki / "agent-A.pem", "key": pki / "agent-A.key"}
+        with ZenohPredictClient(ep, car="A", token=TOKEN, timeout_s=2, **agent) as client:
+            with pytest.raises(PredictError) as err:  # the router drops a car's agent's query
+                client.predict(images)
+            assert err.value.code == "no_reply"
+        with pytest.raises(PredictError, match="cannot reach"):  # mutual TLS: no certificate, no session
+            ZenohPredictClient(ep, car="A", token=TOKEN, ca=pki / "ca.pem", timeout_s=2)
+    finally:
+        if srv is not None:
+            srv.stop()
+        router.terminate()
+        try:
+            router.wait(20)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait(5)
