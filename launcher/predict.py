@@ -3,8 +3,8 @@
 Prints the control points and the sampled curve (or the server's JSON with ``--json``) and can draw
 the predicted path over the window's last frame (``--png``): projected into the driver's view with
 a pinhole camera, and in a top-down panel beside it. The camera is the one ``/v1/models`` reports
-as ``camera`` where a server does; otherwise the simulator's default driver's-eye camera
-(:data:`DEFAULT_CAMERA`), which is what the shipped model was trained on. Through
+(:func:`camera_from_model_info`) where a server does; otherwise the simulator's default
+driver's-eye camera (:data:`DEFAULT_CAMERA`), which is what the shipped model was trained on. Through
 :mod:`protocol.predict_client`: no torch, no server code.
 """
 
@@ -33,6 +33,23 @@ DEFAULT_CAMERA: dict[str, float] = {
     "forward_m": -0.4,  # eye ahead of the car's origin (the ego frame's origin)
     "aspect": 1280 / 720,  # width / height of the full view before it was resized
 }
+
+
+# the checkpoint metadata's names (training/collect.py records them in ``extra``) → DEFAULT_CAMERA's
+_METADATA_CAMERA = {"camera_hfov_deg": "fov_deg", "camera_pitch_deg": "pitch_deg", "camera_height_m": "height_m"}
+
+
+def camera_from_model_info(info: dict[str, Any]) -> dict[str, float] | None:
+    """The camera a ``/v1/models`` entry reports: a ``camera`` object (DEFAULT_CAMERA's keys) or the
+    checkpoint metadata's ``camera_*`` values (top level or in ``extra``); None when it reports none."""
+    cam = info.get("camera")
+    if isinstance(cam, dict):
+        return {k: float(v) for k, v in cam.items() if k in DEFAULT_CAMERA}
+    for where in (info, info.get("extra") or {}):
+        found = {_METADATA_CAMERA[k]: float(v) for k, v in where.items() if k in _METADATA_CAMERA}
+        if found:
+            return found
+    return None
 
 
 def project_to_image(points: np.ndarray, width: int, height: int, camera: dict[str, float] | None = None) -> np.ndarray:
@@ -198,7 +215,7 @@ def _run(args: argparse.Namespace) -> int:
         client = HttpPredictClient(args.http, token=args.token, ca=args.ca, timeout_s=args.timeout)
         info = _model_info(client)
         context, size = int(info["context_length"]), (int(info["image_width"]), int(info["image_height"]))
-        camera = info.get("camera")
+        camera = camera_from_model_info(info)
         via = args.http
     else:
         if args.samples is not None:
@@ -223,5 +240,6 @@ def _run(args: argparse.Namespace) -> int:
         _print_text(result, via, round_trip_ms)
     if args.png is not None:
         w, h = draw_png(args.png, frames[-1], result, camera)
-        print(f"wrote {args.png} ({w}x{h})", file=sys.stderr if args.json else sys.stdout)
+        used = "the model's camera" if camera else "the simulator's default camera"
+        print(f"wrote {args.png} ({w}x{h}; path projected with {used})", file=sys.stderr if args.json else sys.stdout)
     return 0

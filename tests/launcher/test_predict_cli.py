@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("zenoh")
 pytest.importorskip("httpx")
 
-from launcher.predict import DEFAULT_CAMERA, project_to_image
+from launcher.predict import DEFAULT_CAMERA, camera_from_model_info, project_to_image
 from tests.launcher.cli_helpers import assert_usage_error, run_cli
 from tests.launcher.predict_helpers import TOKEN, de_casteljau, free_port, server_api, start_server, window
 
@@ -77,6 +77,7 @@ def test_a_video_window_and_the_png(server, tmp_path):
     r = run_cli("predict", "--http", server.url, "--token", TOKEN, "--at", "5", "--json", "--png", str(out), str(tmp_path / "lap.avi"))  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["control_points"] == expect["control_points"]
+    assert "projected with the simulator's default camera" in r.stderr
     png = cv2.imread(str(out))
     assert png.shape == (264, 800 + 264, 3)  # the 200x66 frame x4, beside a square top-down panel
     green = (png[..., 1] > 200) & (png[..., 0] < 60) & (png[..., 2] < 60)
@@ -98,6 +99,22 @@ def test_projection_of_the_default_camera():
     assert p[1] == pytest.approx(h / 2 + f * math.tan(down), abs=1e-6)
     assert p[0] == pytest.approx(w / 2 - f * 2.0 / depth, abs=1e-6)
     assert np.isnan(project_to_image(np.array([[eye_x - 1.0, 0.0]]), w, h)).all()  # behind the eye
+
+
+def test_the_camera_a_model_listing_reports():
+    assert camera_from_model_info({"model_id": "m"}) is None  # today's /v1/models: the default camera
+    extra = {"camera_hfov_deg": "90.0", "camera_pitch_deg": "-5", "camera_height_m": "1.2", "output_scale": 19.6}
+    want = {"fov_deg": 90.0, "pitch_deg": -5.0, "height_m": 1.2}
+    assert camera_from_model_info({"extra": extra}) == want  # the checkpoint metadata's names
+    assert camera_from_model_info(extra) == want
+    assert camera_from_model_info({"camera": {"fov_deg": 70, "aspect": 2.0, "junk": 1}}) == {
+        "fov_deg": 70.0,
+        "aspect": 2.0,
+    }
+    # a wider field of view puts the same point nearer the centre
+    p80 = project_to_image(np.array([[20.0, 3.0]]), 200, 66)[0]
+    p90 = project_to_image(np.array([[20.0, 3.0]]), 200, 66, camera_from_model_info({"extra": extra}))[0]
+    assert abs(p90[0] - 100) < abs(p80[0] - 100)
 
 
 def test_user_mistakes_are_one_line(server, tmp_path):
