@@ -46,6 +46,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_server import open_session  # noqa: E402  (retried until the process listens)
 
+from launcher.ports import free_port  # noqa: E402
+
 CAPTURE = ROOT / ".." / "shared" / "data" / "captures" / "f1-25-catalunya.pcap"
 PAPER_INSERT_US = 707.0
 TARGET_C2P_MS = 2.0
@@ -201,12 +203,6 @@ def micro(n: int) -> dict:
         "encode_frame_us": [v / 1e3 for v in pct(enc)],
         "plan": fast.describe(),
     }
-
-
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run_peer(inst: str, seconds: float, env: dict) -> dict:

@@ -20,7 +20,6 @@ from ca_helpers import (
     CATALUNYA,
     PYTHON,
     ScreenWriter,
-    free_port,
     read_stamp,
     sender_result,
     start_sender,
@@ -32,17 +31,9 @@ from protocol.frame_codec import decode_frame
 from protocol.messages import Command, Telemetry
 from protocol.recording import open_recording, parse_datagram_wire
 from protocol.shm import VirtualJoystick
+from tests.net_helpers import free_port, wait_for
 
 needs_capture = pytest.mark.skipif(not CATALUNYA.is_file(), reason=f"real capture {CATALUNYA} not available")
-
-
-def _wait(cond, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 @needs_capture
@@ -77,7 +68,7 @@ def test_agent_subprocess_publishes_records_and_drives_the_joystick(tmp_path: Pa
             session.declare_subscriber(keys.telemetry(car), lambda s: got["telemetry"].append(Telemetry.from_bytes(s.payload.to_bytes()))),
             session.declare_subscriber(keys.telemetry_raw(car), lambda s: got["raw"].append(parse_datagram_wire(s.payload.to_bytes()))),
         ]  # fmt: skip
-        assert _wait(lambda: len(got["frames"]) >= 10, 30), f"no frames: {log[-5:]}"
+        assert wait_for(lambda: len(got["frames"]) >= 10, 30), f"no frames: {log[-5:]}"
         alive = session.liveliness().get(keys.alive("agent", car))
         tokens = [r.ok.key_expr for r in alive if r.ok is not None]
         assert [str(k) for k in tokens] == [keys.alive("agent", car)]
@@ -87,12 +78,12 @@ def test_agent_subprocess_publishes_records_and_drives_the_joystick(tmp_path: Pa
         for k in range(30):  # 0.6 s of commands at 50 Hz, while telemetry flows
             pub.put(Command(car_id=car, sequence=k, steer=0.5, throttle=0.7, brake=0.0).to_bytes())
             time.sleep(0.02)
-        assert _wait(lambda: joy.read().throttle == 0.7, 5)
+        assert wait_for(lambda: joy.read().throttle == 0.7, 5)
         assert joy.read().steer == 0.5
-        assert _wait(lambda: joy.read().brake == 0.6, 2), "deadman did not fire after commands stopped"
+        assert wait_for(lambda: joy.read().brake == 0.6, 2), "deadman did not fire after commands stopped"
         assert joy.read().throttle == 0.0 and joy.read().steer == 0.0
         sent = sender_result(sender, 60)["sent"]
-        assert _wait(lambda: len(got["telemetry"]) >= 20, 10)
+        assert wait_for(lambda: len(got["telemetry"]) >= 20, 10)
         time.sleep(0.5)
         agent.send_signal(signal.SIGINT)
         assert agent.wait(30) == 0, log[-10:]
@@ -162,7 +153,7 @@ def test_agent_subprocess_publishes_records_and_drives_the_joystick(tmp_path: Pa
         assert summary["replayed"]["frame"] == counts["frame"]
         assert summary["replayed"]["datagram"] == counts["telemetry/raw"]
         # DROP congestion control may shed some under CPU starvation; the bulk must arrive
-        assert _wait(lambda: rgot["frames"] >= counts["frame"] * 0.8, 20), rgot
+        assert wait_for(lambda: rgot["frames"] >= counts["frame"] * 0.8, 20), rgot
         assert rgot["telemetry"] >= counts["telemetry"] * 0.8
         for s in rsubs:
             s.undeclare()

@@ -137,7 +137,7 @@ print(json.dumps({"attempts": attempts, "failures": failures, "loaded": loaded})
 
 
 def test_game_path_never_reaches_posix_only_or_simulator_only_modules() -> None:
-    from ca_helpers import free_port
+    from tests.net_helpers import free_port
 
     modules = game_path_modules()
     assert "capture_agent.cli" in modules and "capture_agent.joystick.devices" in modules

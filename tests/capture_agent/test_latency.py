@@ -105,7 +105,7 @@ def test_ramp_cli_against_the_real_simulator_with_an_injected_lag(tmp_path) -> N
     import json
     import socket
 
-    from ca_helpers import free_port
+    from tests.net_helpers import free_port
 
     inst = uuid.uuid4().hex[:10]
     port = free_port(socket.SOCK_DGRAM)

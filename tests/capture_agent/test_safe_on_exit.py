@@ -22,11 +22,12 @@ import uuid
 from collections.abc import Iterator
 
 import pytest
-from ca_helpers import PYTHON, REPO, free_port, zenoh_session
+from ca_helpers import PYTHON, REPO, zenoh_session
 
 from protocol import keys
 from protocol.messages import Command
 from protocol.shm import VirtualJoystick
+from tests.net_helpers import free_port
 
 SAFE_BRAKE = 0.35
 DEADMAN_MS = 150

@@ -37,7 +37,7 @@ def test_the_agents_helper_threads_are_batch(tmp_path) -> None:
     from capture_agent.agent import Agent
     from capture_agent.config import AgentSettings
     from protocol.zenoh_config import ZenohSettings
-    from tests.capture_agent.ca_helpers import free_port
+    from tests.net_helpers import free_port
 
     settings = AgentSettings(
         frame_source="none",

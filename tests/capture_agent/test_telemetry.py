@@ -19,6 +19,7 @@ from capture_agent.telemetry.udp import UdpListener
 from protocol import f1
 from protocol.clock import ClockSync
 from protocol.recording import RecordingWriter, open_recording
+from tests.net_helpers import wait_for
 
 needs_capture = pytest.mark.skipif(not CATALUNYA.is_file(), reason=f"real capture {CATALUNYA} not available")
 
@@ -34,15 +35,6 @@ def _motion(session_time: float, frame: int, x: float) -> bytes:
     return f1.encode(rec)
 
 
-def _wait(cond, timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
-
-
 def test_garbage_datagrams_are_counted_and_ignored(tmp_path: Path) -> None:
     path = tmp_path / "t.mcap"
     rec = RecordingWriter(path, car_id="5")
@@ -56,7 +48,7 @@ def test_garbage_datagrams_are_counted_and_ignored(tmp_path: Path) -> None:
         for k, g in enumerate(good):
             sock.sendto(g, ("127.0.0.1", listener.port))
             sock.sendto(garbage[k % len(garbage)], ("127.0.0.1", listener.port))
-        assert _wait(lambda: pipe.decoded + pipe.garbage >= 60)
+        assert wait_for(lambda: pipe.decoded + pipe.garbage >= 60)
         assert pipe.drain()
     finally:
         sock.close()
@@ -90,7 +82,7 @@ def test_receive_stamps_are_monotonic_clock_at_arrival() -> None:
             sock.sendto(k.to_bytes(4, "little"), ("127.0.0.1", listener.port))
             sent.append((before, time.monotonic_ns()))
             time.sleep(0.002)
-        assert _wait(lambda: len(got) == 20)
+        assert wait_for(lambda: len(got) == 20)
     finally:
         sock.close()
         listener.stop()
@@ -146,7 +138,7 @@ def _clock_on_capture(seconds: float) -> tuple:
     try:
         proc = start_sender(listener.port, seconds, lateness_list=True)
         result = sender_result(proc, timeout=seconds + 60)
-        assert _wait(lambda: pipe.decoded + pipe.garbage >= result["sent"], 10)
+        assert wait_for(lambda: pipe.decoded + pipe.garbage >= result["sent"], 10)
         pipe.drain()
     finally:
         listener.stop()

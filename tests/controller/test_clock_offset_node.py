@@ -13,7 +13,8 @@ import time
 
 import pytest
 
-from tests.controller.test_node_integration import Loop, first_normal, first_safe, wait_for
+from tests.controller.test_node_integration import Loop, first_normal, first_safe
+from tests.net_helpers import wait_for
 
 OFFSET_NS = -5_000_000_000  # the game host's clock reads 5 s less than this one
 PIPELINE_MS = 10.0  # capture → prediction published, on the game host

@@ -14,7 +14,6 @@ import os
 import re
 import select
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,25 +27,10 @@ zenoh = pytest.importorskip("zenoh")
 
 from protocol import keys  # noqa: E402
 from protocol.messages import Command, Prediction, Telemetry, Vec3  # noqa: E402
+from tests.net_helpers import free_port, wait_for  # noqa: E402
 
 BIN = Path(sys.executable).parent
 SOURCE = Path(__file__).resolve().parent / "prediction_source.py"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(pred, timeout: float, step: float = 0.005):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        got = pred()
-        if got:
-            return got
-        time.sleep(step)
-    return pred()
 
 
 class Loop:
@@ -170,7 +154,7 @@ def first_normal(lp: Loop, t_ns: int, timeout: float = 10.0):
 
 
 def first_safe(lp: Loop, t_ns: int, timeout: float = 5.0):
-    return wait_for(lambda: next((c for c in lp.since(t_ns) if c[1].safe), None), timeout, step=0.001)
+    return wait_for(lambda: next((c for c in lp.since(t_ns) if c[1].safe), None), timeout, every_s=0.001)
 
 
 @pytest.mark.timeout(120)

@@ -1,8 +1,7 @@
-"""Shared helpers for the serving tests: small real models, free ports, frames, Zenoh sessions."""
+"""Shared helpers for the serving tests: small real models, frames, Zenoh sessions (ports and waits: tests/net_helpers.py)."""
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -23,12 +22,6 @@ def small_model(name: str = "bezier", seed: int = 0, **overrides):
     extra = dict(SMALL_3D) if name in ("bezier", "bezier_no3d") else {"conv3d_width": 0.25, "conv3d_bottleneck": 8}
     meta = default_metadata(name, hidden_size=32, extra=extra, **overrides)
     return build_model(meta).eval()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def settings(port: int | None = None, **kw) -> ServerSettings:
@@ -61,12 +54,3 @@ def frame_bytes(
         car_id=car, frame_id=frame_id, capture_time_ns=capture_ns or time.monotonic_ns(), width=w, height=h
     )
     return encode_frame(meta, img), img
-
-
-def wait_for(cond, timeout_s: float = 10.0, every_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(every_s)
-    return cond()

@@ -12,7 +12,8 @@ import pytest
 from inference_server.service import InferenceService
 from inference_server.window import MEDIA_TYPE, encode_window
 from protocol.messages import FrameMeta
-from tests.inference_server.serving_helpers import free_port, settings, small_model
+from tests.inference_server.serving_helpers import settings, small_model
+from tests.net_helpers import free_port
 
 
 @pytest.fixture(scope="module")

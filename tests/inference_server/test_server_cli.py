@@ -10,8 +10,9 @@ import time
 import httpx
 
 from inference_server.models.base import save_checkpoint
-from tests.inference_server.serving_helpers import client_session, free_port, small_model, wait_for
+from tests.inference_server.serving_helpers import client_session, small_model
 from tests.launcher.cli_helpers import assert_usage_error, run_cli
+from tests.net_helpers import free_port, wait_for
 
 CLI = [sys.executable, "-m", "launcher.main", "server"]
 

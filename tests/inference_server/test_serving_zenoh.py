@@ -16,11 +16,10 @@ from protocol.messages import FrameMeta, Prediction
 from tests.inference_server.serving_helpers import (
     client_session,
     frame_bytes,
-    free_port,
     settings,
     small_model,
-    wait_for,
 )
+from tests.net_helpers import free_port, wait_for
 
 
 @pytest.fixture

@@ -13,7 +13,8 @@ from pathlib import Path
 
 from inference_server.models.base import save_checkpoint
 from protocol.shm import ScreenBuffer
-from tests.inference_server.serving_helpers import small_model, wait_for
+from tests.inference_server.serving_helpers import small_model
+from tests.net_helpers import wait_for
 
 
 def _children(pid: int) -> set[int]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import threading
 import time
@@ -11,12 +10,7 @@ import time
 import pytest
 
 from tests.launcher.cli_helpers import CLI, assert_usage_error, run_cli
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.net_helpers import free_port
 
 
 def test_server_refuses_an_open_http_api_without_a_token():
@@ -74,7 +68,7 @@ def test_router_runs_on_its_listen_endpoint_and_reads_zenohd_files(tmp_path):
 
     from protocol.zenoh_config import ZenohSettings
 
-    port = _free_port()
+    port = free_port()
     conf = tmp_path / "router.json5"
     conf.write_text(f'{{ // zenohd format\n  mode: "router", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }} }}\n')
     p = subprocess.Popen(
@@ -130,7 +124,7 @@ def test_a_zenohd_file_with_tls_plus_the_fleet_flags_starts_with_access_control(
     from launcher.certs import ensure_ca, issue
 
     ca, router = ensure_ca(tmp_path), issue(tmp_path, "router")
-    port = _free_port()
+    port = free_port()
     conf = tmp_path / "router.json5"
     conf.write_text(
         f"""{{

@@ -8,7 +8,6 @@ another car; and that the allowed paths still deliver.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from pathlib import Path
@@ -22,14 +21,9 @@ from launcher.certs import ensure_ca, issue  # noqa: E402
 from launcher.router import deployment_acl  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.zenoh_config import ZenohSettings, ZenohTls  # noqa: E402
+from tests.net_helpers import free_port  # noqa: E402
 
 NAMES = ["router", "agent-A", "controller-A", "controller-B", "server-gpu0", "observer", "stranger"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +41,7 @@ def _tls(pki: Path, cn: str | None, mtls: bool, ca: Path | None = None) -> Zenoh
 
 
 def _router(pki: Path, mtls: bool, acl: dict | None = None):
-    ep = f"tls/127.0.0.1:{_free_port()}"
+    ep = f"tls/127.0.0.1:{free_port()}"
     s = ZenohSettings(mode="router", listen=[ep], tls=_tls(pki, "router", mtls), access_control=acl)
     return zenoh.open(zenoh.Config.from_json5(s.to_json5())), ep
 

@@ -21,7 +21,7 @@ from launcher.certs import ensure_ca, issue  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.zenoh_config import ZenohSettings, ZenohTls  # noqa: E402
 from tests.launcher.cli_helpers import CLI  # noqa: E402
-from tests.launcher.test_router_security import _free_port  # noqa: E402
+from tests.net_helpers import free_port  # noqa: E402
 
 
 def _tls_flags(pki: Path, cn: str) -> list[str]:
@@ -52,7 +52,7 @@ def test_controller_cli_through_the_secure_router(tmp_path):
     ensure_ca(pki)
     for cn in ("router", "agent-A", "controller-A", "controller-B"):
         issue(pki, cn)
-    ep = f"tls/127.0.0.1:{_free_port()}"
+    ep = f"tls/127.0.0.1:{free_port()}"
     router, rout = _start(
         ["router", "--listen", ep, *_tls_flags(pki, "router"), "--cars", "A", "B", "--servers", "gpu0"]
     )
