@@ -15,7 +15,8 @@ from pydantic_settings import SettingsConfigDict
 
 from capture_agent.joystick.base import Calibration
 from capture_agent.joystick.deadman import DeadmanSettings
-from capture_agent.resize import Roi, parse_size
+from capture_agent.resize import Roi
+from protocol.argtypes import parse_size
 from protocol.settings import LayeredSettings
 from protocol.zenoh_config import ZenohSettings
 

@@ -58,7 +58,7 @@ class SteerRecorder:
         if pkt.packet_id != f1.PacketId.CAR_TELEMETRY:
             return
         idx = pkt.player_car_index
-        if idx >= 22:
+        if idx >= pkt.layout.num_cars:
             return
         s = -float(pkt["car_telemetry_data", idx, "steer"])  # game: +1 = right
         with self._lock:

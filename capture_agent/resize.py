@@ -54,17 +54,6 @@ class Roi:
         return self
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """``WxH`` → (width, height)."""
-    try:
-        w, h = (int(p) for p in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"size {text!r} is not WIDTHxHEIGHT (e.g. 200x66)") from None
-    if not (0 < w <= 8192 and 0 < h <= 8192):
-        raise ValueError(f"size {text!r} out of range")
-    return w, h
-
-
 def _box_width(factor: float) -> int:
     """The odd box width nearest the shrink factor left after halving (a centred box needs odd)."""
     return 2 * round((factor - 1) / 2) + 1

@@ -2,7 +2,8 @@
 
 The ``*_int``/``*_float``/``port`` functions are argparse ``type=`` callables (argparse turns their
 ``ArgumentTypeError`` into ``deepracing CMD: error: argument --flag: …``); ``ensure_tcp_port_free``
-probes a port before a role spends seconds loading a model only to fail binding it.
+probes a port before a role spends seconds loading a model only to fail binding it; ``parse_size``
+reads the ``WxH`` sizes of the agent's config and the simulator's screen.
 """
 
 from __future__ import annotations
@@ -40,6 +41,20 @@ nonneg_float = _number(float, lambda v: v >= 0, "a number ≥ 0")
 unit_float = _number(float, lambda v: 0 <= v <= 1, "a number in [0, 1]")
 port = _number(int, lambda v: 0 <= v <= 65535, "a port number (0–65535)")
 real_float = _number(float, lambda v: True, "a number")
+
+
+def parse_size(text: str, max_pixels: int | None = None) -> tuple[int, int]:
+    """``WxH`` (either case of x) → (width, height), each 1..8192 and at most ``max_pixels`` in all.
+
+    ValueError naming ``text`` otherwise: a pydantic validator shows it as it is, a CLI puts its flag
+    in front (``UsageError(f"--screen-size: {exc}")``)."""
+    try:
+        w, h = (int(p) for p in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size {text!r} is not WxH (width x height, e.g. 200x66)") from None
+    if not (0 < w <= 8192 and 0 < h <= 8192) or (max_pixels is not None and w * h > max_pixels):
+        raise ValueError(f"size {text!r} out of range")
+    return w, h
 
 
 def existing_file(text: str) -> Path:

@@ -57,9 +57,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from protocol.argtypes import parse_size
     from protocol.errors import UsageError
     from simulator.expert import ExpertConfig
-    from simulator.runner import RunOptions, parse_size, run
+    from simulator.runner import RunOptions, run
     from simulator.udp import parse_hostport
 
     if args.steps_per_command < 1:
@@ -68,6 +69,10 @@ def main(args: argparse.Namespace) -> int:
         expert = ExpertConfig(speed_scale=args.speed_scale, lateral_offset_m=args.lateral_offset)
     except ValueError as exc:
         raise UsageError(f"bad expert option: {exc.errors()[0]['msg'] if hasattr(exc, 'errors') else exc}") from exc
+    try:
+        screen_size = parse_size(args.screen_size, max_pixels=4096 * 4096)
+    except ValueError as exc:
+        raise UsageError(f"--screen-size: {exc}") from None
     opts = RunOptions(
         track=args.track,
         driver=args.driver,
@@ -79,7 +84,7 @@ def main(args: argparse.Namespace) -> int:
         udp=parse_hostport(args.udp) if args.udp else None,
         packet_format=args.packet_format,
         screen=args.screen,
-        screen_size=parse_size(args.screen_size),
+        screen_size=screen_size,
         joystick=args.joystick,
         snapshot=args.snapshot,
         seed=args.seed,

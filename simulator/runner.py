@@ -27,6 +27,7 @@ import numpy as np
 from protocol.errors import UsageError
 from simulator.expert import ExpertConfig, ExpertDriver
 from simulator.metrics import ClosedLoopMetrics
+from simulator.udp import UdpSender
 from simulator.world import SimConfig, Simulator
 
 
@@ -108,11 +109,7 @@ def run(opts: RunOptions) -> RunResult:
     sw, sh = opts.screen_size
     screen = ScreenBuffer(opts.screen, sw, sh, 3, create=True) if opts.screen else None
     joy = VirtualJoystick(opts.joystick, create=True) if opts.joystick else None
-    sender = None
-    if opts.udp:
-        from simulator.udp import UdpSender
-
-        sender = UdpSender(*opts.udp)
+    sender = UdpSender(*opts.udp) if opts.udp else None
     bar = _progress(opts)
     frames = late = 0
     path: list[tuple[float, float, float]] = []
@@ -294,13 +291,3 @@ def write_snapshots(
     plt.close(fig)
     written.append(p)
     return written
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError as exc:
-        raise UsageError(f"--screen-size wants WxH, e.g. 1280x720, got {text!r}") from exc
-    if w <= 0 or h <= 0 or w * h > 4096 * 4096:
-        raise UsageError(f"--screen-size {text!r} out of range")
-    return w, h

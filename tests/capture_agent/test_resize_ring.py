@@ -13,8 +13,9 @@ import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from capture_agent.resize import AreaResizer, FrameProcessor, Roi, parse_size
+from capture_agent.resize import AreaResizer, FrameProcessor, Roi
 from capture_agent.ring import FrameRing
+from protocol.argtypes import parse_size
 
 
 def _scene(h: int = 720, w: int = 1280) -> np.ndarray:

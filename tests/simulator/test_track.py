@@ -172,7 +172,7 @@ def test_trackfile_column_mapping_against_the_f1_25_catalunya_capture(spain_pref
     rows = []
     for _, payload in f1.read_capture(cap):
         p = f1.decode(payload)
-        if isinstance(p, f1.Rejection) or p.packet_id != f1.PacketId.MOTION or p.player_car_index >= 22:
+        if isinstance(p, f1.Rejection) or p.packet_id != f1.PacketId.MOTION or p.player_car_index >= p.layout.num_cars:
             continue
         i, k = p.player_car_index, "car_motion_data"
         rows.append(

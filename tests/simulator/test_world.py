@@ -7,9 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol.errors import UsageError
+from protocol.argtypes import parse_size
 from simulator.expert import ExpertDriver, drive
-from simulator.runner import parse_size
 from simulator.udp import parse_hostport
 from simulator.world import SimConfig, Simulator
 
@@ -70,7 +69,7 @@ def test_parse_size_roundtrip(w, h):
 def test_parse_size_rejects_junk(text):
     try:
         w, h = parse_size(text)
-    except UsageError:
+    except ValueError:
         return
     assert w > 0 and h > 0
 
