@@ -23,6 +23,11 @@ import numpy as np
 from protocol.errors import UsageError
 
 GAP_S = 0.25  # a telemetry gap longer than this splits a recording into segments
+# A jump of the car's position faster than this (+ JUMP_SLACK_M) also splits: the game puts the car on
+# track (the real F1 25 capture jumps 185 m between two packets 48 ms apart at its start), and a
+# spline through a jump rings for metres on both sides of it.
+JUMP_SPEED_M_S = 150.0
+JUMP_SLACK_M = 10.0
 
 
 @dataclass
@@ -91,7 +96,8 @@ def split_segments(track: PoseTrack) -> list[PoseTrack]:
     order = np.argsort(track.receive_ns, kind="stable")
     tr = _subset(track, order)
     dt = np.diff(tr.t)
-    cut = np.flatnonzero((dt < -1e-6) | (dt > GAP_S) | (tr.session_uid[1:] != tr.session_uid[:-1])) + 1
+    jump = np.linalg.norm(np.diff(tr.position, axis=0), axis=1) > JUMP_SPEED_M_S * np.abs(dt) + JUMP_SLACK_M
+    cut = np.flatnonzero((dt < -1e-6) | (dt > GAP_S) | jump | (tr.session_uid[1:] != tr.session_uid[:-1])) + 1
     bounds = np.concatenate([[0], cut, [len(tr.t)]])
     out = []
     for a, b in itertools.pairwise(bounds):
