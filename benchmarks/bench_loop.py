@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import socket
 import sys
 import tempfile
 import time
@@ -77,25 +78,17 @@ def run_loop(
 ) -> dict:
     import zenoh
 
-    from launcher.demo import (
-        AppliedProbe,
-        LiveStats,
-        Role,
-        _subscribe,
-        free_tcp_port,
-        free_udp_port,
-        model_screen_size,
-        remove_shm,
-        stop_roles,
-    )
+    from launcher.demo_roles import Role, model_screen_size, remove_shm, stop_roles
+    from launcher.demo_stats import AppliedProbe, LiveStats, subscribe
+    from launcher.ports import free_port
     from protocol import keys
     from protocol.messages import Prediction
     from protocol.zenoh_config import ZenohSettings
 
     inst = uuid.uuid4().hex[:12]
     screen_size = screen or model_screen_size(ckpt)
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    udp = free_udp_port()
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    udp = free_port(socket.SOCK_DGRAM)
     router = zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="router", listen=[ep]).to_json5()))
     car = "bench"
     server_name = f"bench-{inst[:6]}"
@@ -153,7 +146,7 @@ def run_loop(
     stats = LiveStats()
     probe = AppliedProbe(inst)
     stats.probe = probe
-    subs = _subscribe(router, car, stats, probe)
+    subs = subscribe(router, car, stats, probe)
     published: list = []  # each prediction's Timing (capture → published, the server's stages)
 
     def on_prediction(sample) -> None:
@@ -217,7 +210,7 @@ def run_loop(
 
 
 def wait_roles(router, roles: dict, need: dict[str, str], timeout_s: float = 240.0) -> None:
-    from launcher.demo import _alive
+    from launcher.demo_roles import role_alive
 
     deadline = time.monotonic() + timeout_s
     while need and time.monotonic() < deadline:
@@ -225,7 +218,7 @@ def wait_roles(router, roles: dict, need: dict[str, str], timeout_s: float = 240
             if r.proc is not None and not r.alive():
                 raise RuntimeError(f"{n} exited:\n{r.tail(30)}")
         for role, ident in list(need.items()):
-            if _alive(router, role, ident):
+            if role_alive(router, role, ident):
                 del need[role]
         time.sleep(0.2)
     if need:
@@ -341,7 +334,9 @@ def main() -> int:
                 )
             ok &= report(name, origin, r, base, args.baseline_accel)
         if not args.skip_cars:
-            from bench_server import free_port, open_session, run_cars, start_server, wait_ready
+            from bench_server import open_session, run_cars, start_server, wait_ready
+
+            from launcher.ports import free_port
 
             for name in args.configs:
                 ckpt, origin = checkpoint_for(name, Path(tmp))

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from launcher.demo import Role, free_tcp_port
+from launcher.demo_roles import Role
+from launcher.ports import free_port
 from protocol import keys
 from protocol.frame_codec import encode_frame
 from protocol.messages import Command, FrameMeta, Telemetry, Vec3
@@ -21,7 +22,7 @@ def open_router():
 
     from protocol.zenoh_config import ZenohSettings
 
-    port = free_tcp_port()
+    port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     return zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="router", listen=[ep]).to_json5())), ep
 

@@ -9,13 +9,14 @@ import uuid
 import pytest
 
 from inference_server.models.base import save_checkpoint
-from launcher.demo import stop_roles
+from launcher.demo_roles import stop_roles
 from protocol import keys
 from protocol.frame_codec import encode_frame
 from protocol.messages import FrameMeta
 from protocol.shm import VirtualJoystick
-from tests.inference_server.serving_helpers import small_model, wait_for
+from tests.inference_server.serving_helpers import small_model
 from tests.launcher.loop_helpers import CommandLog, Feeder, open_router, start_role, wait_alive
+from tests.net_helpers import wait_for
 
 
 def _spray_garbage(session) -> None:
