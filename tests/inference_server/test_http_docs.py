@@ -10,7 +10,7 @@ import pytest
 
 from inference_server.service import InferenceService
 from tests.inference_server.serving_helpers import settings, small_model
-from tests.launcher.predict_helpers import free_port
+from tests.net_helpers import free_port
 
 pytest.importorskip("fastapi_offline")
 STATIC = importlib.resources.files("fastapi_offline") / "static"

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import re
-import socket
 import subprocess
 import threading
 import time
@@ -19,12 +18,6 @@ from tests.launcher.cli_helpers import CLI
 REPO = Path(__file__).resolve().parents[2]
 CHECKPOINT = REPO / "inference_server" / "checkpoints" / "bezier_no3d.pt"
 TOKEN = "pr3dict-t0ken"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass

@@ -14,7 +14,8 @@ pytest.importorskip("httpx")
 
 from launcher.predict import DEFAULT_CAMERA, camera_from_model_info, project_to_image
 from tests.launcher.cli_helpers import assert_usage_error, run_cli
-from tests.launcher.predict_helpers import TOKEN, de_casteljau, free_port, server_api, start_server, window
+from tests.launcher.predict_helpers import TOKEN, de_casteljau, server_api, start_server, window
+from tests.net_helpers import free_port
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,8 @@ from protocol.predict_client import (
     read_video,
 )
 from tests.launcher.cli_helpers import CLI, run_cli
-from tests.launcher.predict_helpers import TOKEN, de_casteljau, free_port, server_api, start_server, window
+from tests.launcher.predict_helpers import TOKEN, de_casteljau, server_api, start_server, window
+from tests.net_helpers import free_port
 
 
 @pytest.fixture(scope="module")

@@ -24,6 +24,8 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.net_helpers import free_port
+
 REPO = Path(__file__).resolve().parents[2]
 CAPTURE = REPO / ".." / "shared" / "data" / "captures" / "f1-25-catalunya.pcap"
 ORACLE = Path(sys.prefix) / "oracles" / "f1-packets-2025.1.1" / "f1" / "packets.py"
@@ -55,12 +57,6 @@ def _run_in_one_process(*commands: list[str], timeout: float = 240) -> subproces
         "        sys.exit(rc)\n"
     )
     return subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=timeout)
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _udp_bound(port: int) -> bool:
@@ -148,7 +144,7 @@ def test_record_label_train_evaluate_on_real_f1_25_telemetry(tmp_path: Path) -> 
     assert items and items[-1][0] - items[0][0] == pytest.approx(SECONDS, abs=0.1)
 
     # ---- the agent records, as on the game PC (a 3:1 --roi band of the 320x180 screen) ----
-    udp, zport = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    udp, zport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     agent = subprocess.Popen(
         [sys.executable, "-m", "launcher.main", "record", str(rec), "--frame-source", f"video:{video}",
          "--roi", "0,54,320,106", "--udp-host", "127.0.0.1", "--udp-port", str(udp), "--car", "game",
