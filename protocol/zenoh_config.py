@@ -22,7 +22,8 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # How long a silent link lives (Zenoh's default: 10 s). A cut link that outlives its lease is closed
 # and the client reconnects (``connect.retry``) as soon as the network is back; one that does not
 # waits for TCP's retransmission backoff, which after a 3 s cut resumed driving 1.55–1.6 s after the
-# link came back (tests/launcher/test_multihost_netns.py; docs/deployment.md).
+# link came back (tests/launcher/test_multihost_netns.py; docs/deployment.md). Each side judges the
+# other by the lease the other announces: a zenohd-format router file sets it too (deploy/router.json5).
 LEASE_MS = 1000
 KEEP_ALIVES_PER_LEASE = 4
 RETRY_MAX_MS = 250  # reconnect attempts at most this far apart (they fail at once while the route is down)
