@@ -88,8 +88,6 @@ def register(subparsers) -> None:
     p.set_defaults(func=_run)
 
 
-HTTP_PORT_HINT = "pass another --http-port, 0 for any free port, or --no-http"
-
 _FLAGS = (
     "checkpoint",
     "name",
@@ -127,6 +125,7 @@ def _run(args: argparse.Namespace) -> int:
         level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr
     )
     settings = settings_from_args(args)
+    from inference_server.config import HTTP_PORT_HINT
     from protocol.argtypes import ensure_tcp_port_free
     from protocol.zenoh_config import ensure_listen_free
 

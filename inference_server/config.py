@@ -17,6 +17,7 @@ from protocol.settings import LayeredSettings
 from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+HTTP_PORT_HINT = "pass another --http-port, 0 for any free port, or --no-http"
 
 Accel = Literal["auto", "eager", "bf16", "compile", "halves", "compile-int8", "halves-int8", "compile-fp32", "onnx"]
 

@@ -46,8 +46,8 @@ from protocol.errors import UsageError
 
 log = logging.getLogger("deepracing.server")
 
-# relative error allowed against eager fp32 (bf16 keeps 8 mantissa bits)
-_TOLERANCE = {
+# the relative error against eager fp32 at which start-up rejects a path (bf16 keeps 8 mantissa bits)
+TOLERANCE = {
     "eager": 0.0,
     "onnx": 1e-3,
     "bf16": 5e-2,
@@ -390,8 +390,8 @@ class Engine:
                     out = p.head(feats_in, win).float()
                     f = p.encode(win[0]).float()
                 err = max(_rel_err(out, ref), _rel_err(f, ref_f))
-                if not torch.isfinite(out).all() or err > _TOLERANCE[name]:
-                    self.rejected[name] = f"output differs from eager fp32 by {err:.2e} (limit {_TOLERANCE[name]:.0e})"
+                if not torch.isfinite(out).all() or err > TOLERANCE[name]:
+                    self.rejected[name] = f"output differs from eager fp32 by {err:.2e} (limit {TOLERANCE[name]:.0e})"
                     for c in p.cleanup:
                         c.cleanup()
                 else:

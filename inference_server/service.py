@@ -13,7 +13,7 @@ import threading
 import time
 from pathlib import Path
 
-from inference_server.config import ServerSettings, default_checkpoint
+from inference_server.config import HTTP_PORT_HINT, ServerSettings, default_checkpoint
 from inference_server.engine import Engine
 from inference_server.metrics import ServerMetrics
 from inference_server.models.base import DrivingModel
@@ -70,7 +70,6 @@ class InferenceService:
         """Start the HTTP API now (no-op when off or already listening); the port is checked first."""
         if not self.settings.http or self.http is not None:
             return
-        from inference_server.cli import HTTP_PORT_HINT
         from inference_server.http_api import BodyLimit, HttpServer, build_app
         from protocol.argtypes import ensure_tcp_port_free
 

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from protocol.argtypes import size_arg
 from protocol.errors import UsageError
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg"}
@@ -117,13 +118,6 @@ def draw_png(path: Path, frame: np.ndarray, result, camera: dict[str, float] | N
     return canvas.shape[1], canvas.shape[0]
 
 
-def _size(text: str) -> tuple[int, int]:
-    w, sep, h = text.lower().partition("x")
-    if not sep or not w.isdigit() or not h.isdigit() or int(w) < 1 or int(h) < 1:
-        raise argparse.ArgumentTypeError(f"size {text!r} is not WIDTHxHEIGHT, e.g. 200x66")
-    return int(w), int(h)
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "predict",
@@ -152,7 +146,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--context", type=int, default=5, help="over Zenoh: the model's window length C (default 5)")
     p.add_argument(
-        "--size", type=_size, default=(200, 66), help="over Zenoh: the model's image size WxH (default 200x66)"
+        "--size", type=size_arg, default=(200, 66), help="over Zenoh: the model's image size WxH (default 200x66)"
     )
     p.add_argument("--samples", type=int, help="over HTTP: points on the returned curve (default: the server's)")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the answer (default 30)")

@@ -57,6 +57,14 @@ def parse_size(text: str, max_pixels: int | None = None) -> tuple[int, int]:
     return w, h
 
 
+def size_arg(text: str) -> tuple[int, int]:
+    """``parse_size`` as an argparse type: argparse names the flag in front of the message."""
+    try:
+        return parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def existing_file(text: str) -> Path:
     """A path that must name a file now (a checkpoint, a capture, a recording)."""
     p = Path(text)

@@ -144,7 +144,7 @@ def test_auto_builds_only_what_this_cpu_offers_and_one_thread_means_one_core():
 def test_a_rejected_int8_path_falls_back_to_its_bf16_twin(monkeypatch):
     import inference_server.engine as engine_module
 
-    monkeypatch.setitem(engine_module._TOLERANCE, "compile-int8", -1.0)  # nothing passes
+    monkeypatch.setitem(engine_module.TOLERANCE, "compile-int8", -1.0)  # nothing passes
     engine = Engine(small_model("bezier"), "cpu", "auto", 1)
     assert "compile-int8" in engine.rejected and "compile" in engine.describe()["candidates_ms"]
 
