@@ -43,6 +43,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--snapshot", metavar="DIR", help="write driver's-view PNGs and a top-down map here at the end")
     p.add_argument("--seed", type=int, default=0, help="random seed of the session (default 0)")
     p.add_argument(
+        "--looks",
+        choices=("plain", "varied"),
+        default="plain",
+        help="driver's view: plain (the look the shipped model learned, default) or varied (palette, textures, "
+        "lighting, other cars drawn from --look-seed)",
+    )
+    p.add_argument("--look-seed", type=int, default=None, help="seed of the varied look (default --seed)")
+    p.add_argument(
         "--max-time", type=positive_float, default=None, help="simulated seconds before giving up (300 s per lap)"
     )
     p.add_argument(
@@ -73,7 +81,11 @@ def main(args: argparse.Namespace) -> int:
         screen_size = parse_size(args.screen_size, max_pixels=4096 * 4096)
     except ValueError as exc:
         raise UsageError(f"--screen-size: {exc}") from None
+    from simulator.looks import session_look
+
+    look_seed = args.seed if args.look_seed is None else args.look_seed
     opts = RunOptions(
+        look=session_look(args.looks, look_seed) if args.looks != "plain" else None,
         track=args.track,
         driver=args.driver,
         laps=args.laps,

@@ -42,17 +42,40 @@ class LookConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    brightness: float = Field(1.0, gt=0, description="overall brightness multiplier")
+    brightness: float = Field(1.0, gt=0, description="overall brightness multiplier (exposure)")
     colour_jitter: float = Field(0.0, ge=0, le=0.5, description="± relative random tint per palette colour")
     sky_rgb: tuple[int, int, int] = (110, 160, 225)
     show_cockpit: bool = True
+    # Varied looks (simulator.looks.varied_look draws them from a seed). The defaults draw the plain
+    # look byte for byte as before: the shipped model and the tests were made with it.
+    palette: dict[str, tuple[int, int, int]] = Field(
+        default_factory=dict, description="colours by name overriding the plain palette (render.PALETTE)"
+    )
+    sky_horizon_rgb: tuple[int, int, int] | None = Field(None, description="sky colour at the horizon (None: derived)")
+    kerb_stripe_m: float = Field(4.0, gt=0.2, description="length of one kerb stripe")
+    kerb_width_m: float = Field(1.3, gt=0, le=3, description="kerb width beside the limit line")
+    ad_panel_m: float = Field(12.0, gt=0.5, description="length of one advertising panel on the barriers")
+    asphalt_patches: float = Field(0.0, ge=0, le=1, description="share of the lap resurfaced in another shade")
+    grass_stripe_m: float = Field(0.0, ge=0, description="mowing stripes this long along the track (0 = none)")
+    ground_grain: float = Field(0.0, ge=0, le=0.4, description="± relative brightness noise fixed to the ground")
+    grain_m: float = Field(1.0, gt=0.05, description="cell size of the ground grain")
+    sun_azimuth_deg: float = Field(0.0, description="sun direction in the world's ground plane (0 = +x)")
+    sun_strength: float = Field(0.0, ge=0, le=1, description="lit/shaded contrast of walls and across the image")
+    haze: float = Field(0.0, ge=0, le=0.9, description="share of haze colour at the horizon (fog with distance)")
+    haze_rgb: tuple[int, int, int] = (200, 205, 215)
+    cars: int = Field(0, ge=0, le=8, description="other cars (ghosts: seen, not hit) a few tens of metres ahead")
+
+    @property
+    def effects(self) -> bool:
+        """Whether any per-frame effect beyond the plain look's polygons is on."""
+        return bool(self.ground_grain or self.sun_strength or self.haze or self.cars)
 
 
 _SHIFT = 4
 _SCALE = 1 << _SHIFT
 _NEAR = 0.3
 
-_PALETTE = {
+PALETTE = {
     "grass": (62, 128, 52),
     "gravel": (196, 178, 140),
     "runoff": (92, 92, 96),
@@ -72,6 +95,19 @@ _PALETTE = {
     "cockpit": (22, 22, 26),
     "start": (250, 250, 250),
 }
+# Colours only varied looks use (drawn with their own random stream so the plain ones stay as they were).
+EXTRA_PALETTE = {
+    "asphalt_patch": (58, 58, 62),
+    "grass_stripe": (72, 142, 60),
+    "car_tyre": (18, 18, 20),
+    "car_0": (200, 20, 30),
+    "car_1": (20, 60, 190),
+    "car_2": (240, 240, 240),
+    "car_3": (240, 140, 20),
+    "car_4": (30, 150, 90),
+    "car_5": (250, 210, 30),
+}
+_CAR_COLOURS = 6
 
 
 class Renderer:
@@ -83,18 +119,28 @@ class Renderer:
         self.look = look or LookConfig()
         rng = np.random.default_rng([seed, 7])
         self.colours: dict[str, tuple[int, int, int]] = {}
-        for name, rgb in _PALETTE.items():
+        for name, rgb in PALETTE.items():
+            rgb = self.look.palette.get(name, rgb)
             jitter = 1.0 + rng.uniform(-1, 1, 3) * self.look.colour_jitter
             c = np.clip(np.asarray(rgb) * jitter * self.look.brightness, 0, 255)
             self.colours[name] = tuple(int(v) for v in c)
         sky = np.clip(np.asarray(self.look.sky_rgb) * self.look.brightness, 0, 255)
         self.sky = sky
+        rng2 = np.random.default_rng([seed, 8])  # the varied look's own stream
+        for name, rgb in EXTRA_PALETTE.items():
+            rgb = self.look.palette.get(name, rgb)
+            jitter = 1.0 + rng2.uniform(-1, 1, 3) * self.look.colour_jitter
+            c = np.clip(np.asarray(rgb) * jitter * self.look.brightness, 0, 255)
+            self.colours[name] = tuple(int(v) for v in c)
+        self._rng2 = rng2
         self.w, self.h = self.cam.width, self.cam.height
         self.fx = (self.w / 2) / math.tan(math.radians(self.cam.fov_deg) / 2)
         self.cx, self.cy = self.w / 2, self.h / 2
         self._build_geometry()
         self._sky_img = self._sky_gradient()
         self._tree_phase = rng.uniform(0, 2 * np.pi, 6)
+        if self.look.effects:
+            self._build_effects()
 
     # ------------------------------------------------------------------ geometry
 
@@ -108,7 +154,7 @@ class Renderer:
         win = max(1, round(20.0 / c.ds))
         kmax = np.max([np.roll(k, j) for j in range(-win, win + 1, max(1, win // 4))], axis=0)
         self.kerb = kmax > 1.0 / 260.0
-        kerb_w = np.where(self.kerb, 1.3, 0.0)
+        kerb_w = np.where(self.kerb, self.look.kerb_width_m, 0.0)
 
         def off(lat: np.ndarray) -> np.ndarray:
             return c.xy + nrm * lat[:, None]
@@ -131,9 +177,15 @@ class Renderer:
             "start_a": off(wl),
             "start_b": off(-wr),
         }
+        if self.look.grass_stripe_m > 0:
+            self.lines["field_l"] = off(wl + 30.0)
+            self.lines["field_r"] = off(-wr - 30.0)
+            self.grass_stripe = np.floor(s / self.look.grass_stripe_m) % 2 == 0
+        if self.look.asphalt_patches > 0:
+            self.patches = _patches(s, tr.length, self.look.asphalt_patches, self._rng2)
         self.gravel = (np.floor(s / 250.0) % 2 == 0) & self.kerb
-        self.kerb_red = np.floor(s / 4.0) % 2 == 0
-        self.ad_kind = (np.floor(s / 12.0) % 3).astype(int)
+        self.kerb_red = np.floor(s / self.look.kerb_stripe_m) % 2 == 0
+        self.ad_kind = (np.floor(s / self.look.ad_panel_m) % 3).astype(int)
         self.post_at = np.zeros(n, dtype=bool)
         self.post_at[(np.arange(0, tr.length, 30.0) / c.ds).astype(int) % n] = True
         length = tr.length
@@ -151,7 +203,9 @@ class Renderer:
                 [np.arange(-8.0, 40.0, 1.0), np.arange(40.0, 120.0, 3.0), np.arange(120.0, cdist, 8.0)]
             )
         self._offs_idx = np.round(self._offs / c.ds).astype(int)
+        self._near = self._offs < 80.0  # where the varied look's stripes and patches are drawn (farther: sub-pixel)
         self._palette_list = list(self.colours.values())
+        self._palette_arr = np.asarray(self._palette_list, dtype=float)
         self._cidx = {name: i for i, name in enumerate(self.colours)}
         self._ad_colour_idx = np.array([self._cidx["ad_a"], self._cidx["ad_b"], self._cidx["ad_c"]])
         self.stand_r = ((s > 0.30 * length) & (s < 0.30 * length + 160)) | (
@@ -162,9 +216,51 @@ class Renderer:
         t = np.linspace(0.0, 1.0, self.h)[:, None]
         top = self.sky * 0.8
         bottom = np.minimum(255, self.sky * 1.1 + 30)
+        if self.look.sky_horizon_rgb is not None:
+            top = self.sky
+            bottom = np.clip(np.asarray(self.look.sky_horizon_rgb) * self.look.brightness, 0, 255)
+            t = np.clip(t * self.h / max(1.0, self._horizon()), 0, 1) ** 0.7  # the horizon colour at the horizon
         col = top[None, :] * (1 - t) + bottom[None, :] * t
         img = np.repeat(col[:, None, :], self.w, axis=1)
         return img.astype(np.uint8)
+
+    def _horizon(self) -> float:
+        return self.cy + self.fx * math.tan(math.radians(self.cam.pitch_deg))
+
+    def _build_effects(self) -> None:
+        """Per-renderer tables of the varied look's effects: sun, haze by image row, ground grain, cars."""
+        look, h = self.look, self.h
+        az = math.radians(look.sun_azimuth_deg)
+        self._sun = np.array([math.cos(az), math.sin(az)])
+        # Forward ground distance of each image row (inf above the horizon): on a flat plane a row is a distance.
+        a = (self.cy - np.arange(h)) / self.fx
+        th = math.radians(self.cam.pitch_deg)
+        den = math.sin(th) + a * math.cos(th)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(den < 0, -self.cam.height_m / den, np.inf)
+        self._row_depth = np.minimum(depth, self.cam.view_distance_m)  # camera depth, for the grain
+        fw = np.where(den < 0, depth * (math.cos(th) - a * math.sin(th)), np.inf)
+        above = np.clip((self._horizon() - np.arange(h)) / (0.12 * h), 0, None)
+        alpha = np.where(np.isfinite(fw), 1 - np.exp(-np.nan_to_num(fw, posinf=1e9) / 140.0), np.exp(-above))
+        self._haze_alpha = (look.haze * alpha).astype(np.float32)
+        haze_rgb = np.clip(np.asarray(look.haze_rgb, dtype=np.float32) * look.brightness, 0, 255)
+        add = np.round(self._haze_alpha[:, None] * haze_rgb[None, :]).astype(np.uint8)
+        self._haze_add = np.ascontiguousarray(np.broadcast_to(add[:, None, :], (h, self.w, 3)))
+        step = max(1, self.w // 64)
+        rows = np.linspace(0, h - 1, max(2, h // step)).round().astype(int)
+        self._light_rows128 = 128.0 * (1.0 - self._haze_alpha[rows])
+        self._light_az = np.arctan((np.arange(0, self.w, step) - self.cx) / self.fx)
+        self._sun_az = az
+        if look.ground_grain > 0 and h > 1:
+            self._build_grain()
+        r = self._rng2
+        n = look.cars
+        self._car_gap = r.uniform(15.0, 90.0, n)
+        self._car_amp = r.uniform(2.0, 10.0, n)
+        self._car_omega = r.uniform(0.05, 0.3, n)
+        self._car_phase = r.uniform(0, 2 * np.pi, n)
+        self._car_lat = r.uniform(-1, 1, n)
+        self._car_colour = np.array([self._cidx[f"car_{k}"] for k in r.integers(0, _CAR_COLOURS, n)], dtype=int)
 
     # ------------------------------------------------------------------ projection
 
@@ -266,11 +362,18 @@ class Renderer:
         self._ground_uv = self._uv(fwc, rtc, 0.0)[0].astype(np.int32)
 
         # Ground layers (bottom to top).
+        look = self.look
+        if look.grass_stripe_m > 0:  # under everything else: wide offsets may reach other parts of the lap
+            stripe = self.grass_stripe[idx] & self._near
+            for side in ("l", "r"):
+                self._strip(img, "run_" + side, "field_" + side, col["grass_stripe"], stripe)
         grav = self.gravel[idx]
         for side in ("l", "r"):
             self._strip(img, "kerb_" + side, "run_" + side, col["gravel"], grav)
             self._strip(img, "kerb_" + side, "run_" + side, col["runoff"], ~grav)
         self._strip(img, "edge_l", "edge_r", col["asphalt"])
+        if look.asphalt_patches > 0:
+            self._strip(img, "edge_l", "edge_r", col["asphalt_patch"], self.patches[idx] & self._near)
         self._strip(img, "edge_l", "line_l", col["line"])
         self._strip(img, "edge_r", "line_r", col["line"])
         kerb = self.kerb[idx]
@@ -282,23 +385,31 @@ class Renderer:
         if start.any():
             self._strip(img, "edge_l", "edge_r", col["start"], start)
 
+        if look.ground_grain > 0 and hz + 1 < self.h:
+            self._grain(img, hz + 1)
+
         # Vertical things, far to near.
         quads, depths, colours = [], [], []
+        normals: list[np.ndarray] = []  # world (x, z) normal of each quad's lit face (varied looks' shading)
         everywhere = np.ones(len(idx), dtype=bool)
         for side in ("l", "r"):
             q, dq, qi = self._walls("barrier_" + side, everywhere, 0.0, 1.1)
             quads.append(q)
             depths.append(dq)
             colours.append(self._ad_colour_idx[self.ad_kind[idx[qi]]])
+            facing = -1.0 if side == "l" else 1.0  # the face toward the track
+            normals.append(facing * tr.centre.normal[idx[qi]])
             stand = (self.stand_l if side == "l" else self.stand_r)[idx]
-            q, dq, _ = self._walls("stand_" + side, stand, 0.0, 9.0)
+            q, dq, qi = self._walls("stand_" + side, stand, 0.0, 9.0)
             quads.append(q)
             depths.append(dq + 0.01)
             colours.append(np.full(len(dq), self._cidx["stand"]))
-            q, dq, _ = self._walls("stand_" + side, stand, 9.0, 10.5)
+            normals.append(facing * tr.centre.normal[idx[qi]])
+            q, dq, qi = self._walls("stand_" + side, stand, 9.0, 10.5)
             quads.append(q)
             depths.append(dq)
             colours.append(np.full(len(dq), self._cidx["stand_roof"]))
+            normals.append(facing * tr.centre.normal[idx[qi]])
             k = self._k["post_" + side]
             pi = np.nonzero(self.post_at[idx] & (self._fw[k] > 1.0))[0]
             if len(pi):
@@ -312,6 +423,13 @@ class Renderer:
                 quads.append(np.stack([m - hw, m + hw, t + hw, t - hw], axis=1))
                 depths += [dg, dg - 0.001]
                 colours += [np.full(len(pi), self._cidx["post"]), np.full(len(pi), self._cidx["post_top"])]
+                normals += [np.tile(-self.f, (len(pi), 1))] * 2  # posts show the camera their lit or shaded side
+        if look.cars:
+            q, dq, cq, nq = self._cars(state)
+            quads.append(q)
+            depths.append(dq)
+            colours.append(cq)
+            normals.append(nq)
         q_all = np.concatenate(quads)
         d_all = np.concatenate(depths)
         c_all = np.concatenate(colours).astype(int)
@@ -326,12 +444,129 @@ class Renderer:
             & (size[:, 0] * size[:, 1] >= 0.5)
         )
         q_all, d_all, c_all = q_all[keep].astype(np.int32), d_all[keep], c_all[keep]
-        palette = self._palette_list
+        if look.sun_strength > 0:  # each face lit by the sun or in its shade
+            shade = 1.0 + 0.5 * look.sun_strength * (np.concatenate(normals)[keep] @ self._sun)
+            palette = np.clip(self._palette_arr[c_all] * shade[:, None], 0, 255).astype(int).tolist()
+            c_all = np.arange(len(c_all))
+        else:
+            palette = self._palette_list
         for j in np.argsort(-d_all, kind="stable"):
             cv2.fillConvexPoly(img, q_all[j], palette[c_all[j]], lineType=cv2.LINE_8, shift=_SHIFT)
+        if look.sun_strength > 0 or look.haze > 0:
+            self._light(img, state.yaw)
         if self.look.show_cockpit:
             self._cockpit(img, state)
         return img
+
+    def _grain(self, img: np.ndarray, row0: int) -> None:
+        """Brightness noise fixed to the ground (it moves with the ground, not the image): a tiling
+        texture of ``grain_m`` texels sampled at the world point under each pixel (coarse samples,
+        upscaled), faded where texels are smaller than a sample."""
+        fw, rt, fade128 = self._grain_grid
+        k = 1.0 / self.look.grain_m
+        f, r, e = self.f * k, self.r * k, self.eye * k
+        mx = cv2.addWeighted(fw, float(f[0]), rt, float(r[0]), float(e[0]))
+        mz = cv2.addWeighted(fw, float(f[1]), rt, float(r[1]), float(e[1]))
+        if self._grain_wrap:  # remap's fixed-point coordinates are int16: keep them small
+            size = float(self._grain_tex.shape[0])
+            np.mod(mx, size, out=mx)
+            np.mod(mz, size, out=mz)
+        n = cv2.remap(self._grain_tex, mx, mz, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        n *= fade128
+        g8 = cv2.convertScaleAbs(n, alpha=1.0, beta=128.0)  # 128 = 1.0, as cv2.multiply's scale
+        # Across (width × 3 channels): the gain is constant within a sample, so channels share it.
+        g8 = cv2.resize(g8, (3 * self.w, self.h - row0), interpolation=cv2.INTER_NEAREST)
+        part = img[row0:].reshape(self.h - row0, 3 * self.w)
+        cv2.multiply(part, g8, dst=part, scale=1.0 / 128.0)
+
+    def _build_grain(self) -> None:
+        """The grain texture (fine noise plus a periodic blur of it: mottling) and the sample grid."""
+        size = 256
+        r = self._rng2
+        fine = r.uniform(-1, 1, (size, size))
+        freq = np.fft.fftfreq(size)
+        sigma = 4.0  # texels
+        kern = np.exp(-2 * (np.pi * sigma) ** 2 * (freq[:, None] ** 2 + freq[None, :] ** 2))
+        coarse = np.real(np.fft.ifft2(np.fft.fft2(r.uniform(-1, 1, (size, size))) * kern))
+        coarse /= max(1e-9, coarse.std())
+        tex = np.clip(0.35 * fine + 0.5 * coarse, -1.2, 1.2)
+        self._grain_tex = (self.look.ground_grain * tex).astype(np.float32)
+        reach = float(np.abs(self.track.centre.xy).max()) + self.cam.view_distance_m + 100.0
+        self._grain_wrap = reach / self.look.grain_m > 30000
+        row0 = int(max(0, min(self.h, math.floor(self._horizon())))) + 1
+        step = max(2, self.w // 200)
+        rows = np.arange(row0, self.h, step)
+        cols = np.arange(0, self.w, step, dtype=float)
+        depth = self._row_depth[rows][:, None]
+        th = math.radians(self.cam.pitch_deg)
+        a = ((self.cy - rows) / self.fx)[:, None]
+        fw = np.broadcast_to(depth * (math.cos(th) - a * math.sin(th)), (len(rows), len(cols)))
+        rt = depth * ((cols - self.cx) / self.fx)[None, :]
+        texel_px = self.look.grain_m * self.fx / depth / step
+        fade = np.clip(texel_px / 1.5 - 0.3, 0, 1) * 128.0
+        self._grain_grid = (
+            np.ascontiguousarray(fw, dtype=np.float32),
+            np.ascontiguousarray(rt, dtype=np.float32),
+            np.ascontiguousarray(np.broadcast_to(fade, fw.shape), dtype=np.float32),
+        )
+
+    def _light(self, img: np.ndarray, yaw: float) -> None:
+        """Brighter toward the sun across the image; haze toward the horizon (a colour blended by row)."""
+        gain = 1.0 + (0.18 * self.look.sun_strength) * np.cos(self._light_az + (yaw - self._sun_az))
+        # A smooth map: computed coarse, stretched over width × 3 channels (128 = 1.0; gain ≤ 1.18).
+        m8 = np.outer(self._light_rows128, gain).astype(np.uint8)
+        m8 = cv2.resize(m8, (3 * self.w, self.h), interpolation=cv2.INTER_LINEAR)
+        flat = img.reshape(self.h, 3 * self.w)
+        cv2.multiply(flat, m8, dst=flat, scale=1.0 / 128.0)
+        if self.look.haze > 0:
+            cv2.add(img, self._haze_add, dst=img)
+
+    def _cars(self, state: SimState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Other cars as boxes a few tens of metres ahead, drifting nearer and farther: their visible
+        faces (a dark tyre band under the body) as quads for the painter's sort."""
+        tr, c = self.track, self.track.centre
+        s = state.lap_distance + self._car_gap + self._car_amp * np.sin(self._car_omega * state.time + self._car_phase)
+        i = np.asarray(c.index(np.mod(s, tr.length)), dtype=int)
+        lat = np.where(self._car_lat > 0, self._car_lat * (tr.w_left[i] - 1.3), self._car_lat * (tr.w_right[i] - 1.3))
+        centre = c.xy[i] + c.normal[i] * lat[:, None]
+        t = np.stack([np.cos(c.heading[i]), np.sin(c.heading[i])], axis=1)
+        left = np.stack([t[:, 1], -t[:, 0]], axis=1)
+        hl, hw = 2.6, 0.95
+        corners = np.stack(
+            [
+                centre - t * hl + left * hw,
+                centre - t * hl - left * hw,
+                centre + t * hl - left * hw,
+                centre + t * hl + left * hw,
+            ],
+            axis=1,
+        )  # (N, 4, 2): back-left, back-right, front-right, front-left
+        d = corners - self.eye
+        fw, rt = d @ self.f, d @ self.r
+        ok = np.all(fw > 1.5, axis=1)
+        a_idx, b_idx = np.array([0, 1, 2, 3]), np.array([1, 2, 3, 0])
+        mid = 0.5 * (corners[:, a_idx] + corners[:, b_idx])  # (N, 4, 2) edge midpoints
+        nrm = mid - centre[:, None, :]
+        nrm /= np.linalg.norm(nrm, axis=2, keepdims=True)
+        seen = (np.einsum("nkj,nkj->nk", mid - self.eye, nrm) < 0) & ok[:, None]
+        n_i, k_i = np.nonzero(seen)
+        if not len(n_i):
+            return np.zeros((0, 4, 2)), np.zeros(0), np.zeros(0, int), np.zeros((0, 2))
+        fa, ra = fw[n_i, a_idx[k_i]], rt[n_i, a_idx[k_i]]
+        fb, rb = fw[n_i, b_idx[k_i]], rt[n_i, b_idx[k_i]]
+        ys = np.array([0.0, 0.25, 0.95, 0.5])[:, None, None]  # ground, top of the tyres, roof, middle
+        uv, dep = self._uv(np.stack([fa, fb])[None], np.stack([ra, rb])[None], ys)  # (4, 2, M, 2), (4, 2, M)
+        depth = 0.5 * (dep[3, 0] + dep[3, 1])
+        low = np.stack([uv[0, 0], uv[0, 1], uv[1, 1], uv[1, 0]], axis=1)
+        body = np.stack([uv[1, 0], uv[1, 1], uv[2, 1], uv[2, 0]], axis=1)
+        tyre = np.full(len(n_i), self._cidx["car_tyre"])
+        normals = nrm[n_i, k_i]
+        return (
+            np.concatenate([low, body]),
+            np.concatenate([depth, depth]),
+            np.concatenate([tyre, self._car_colour[n_i]]),
+            np.concatenate([normals, normals]),
+        )
 
     def _treeline(self, img: np.ndarray, yaw: float, horizon: float) -> None:
         u = np.arange(0, self.w + 1, max(1, self.w // 160), dtype=float)
@@ -363,3 +598,15 @@ class Renderer:
         cv2.line(
             img, tuple((p[0] * _SCALE).astype(int)), tuple((p[1] * _SCALE).astype(int)), c, thick, cv2.LINE_8, _SHIFT
         )
+
+
+def _patches(s: np.ndarray, length: float, share: float, rng: np.random.Generator) -> np.ndarray:
+    """Resurfaced stretches along the lap: which centre samples are patched (``share`` of the stretches)."""
+    patch = np.zeros(len(s), dtype=bool)
+    a = 0.0
+    while a < length:
+        b = a + rng.uniform(15.0, 90.0)
+        if rng.random() < share:
+            patch[(s >= a) & (s < b)] = True
+        a = b
+    return patch

@@ -28,7 +28,7 @@ from protocol.errors import UsageError
 from simulator.expert import ExpertConfig, ExpertDriver
 from simulator.metrics import ClosedLoopMetrics
 from simulator.udp import UdpSender
-from simulator.world import SimConfig, Simulator
+from simulator.world import LookConfig, SimConfig, Simulator
 
 
 @dataclass
@@ -52,6 +52,7 @@ class RunOptions:
     progress: bool = True
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     frame_rate: float = 60.0
+    look: LookConfig | None = None  # the driver's view (None: the plain look)
 
 
 @dataclass
@@ -95,7 +96,8 @@ def run(opts: RunOptions) -> RunResult:
         raise UsageError("--laps must be ≥ 1")
     from protocol.shm import ScreenBuffer, VirtualJoystick
 
-    sim = Simulator(SimConfig(track=opts.track, frame_rate=opts.frame_rate), seed=opts.seed)
+    look = {"look": opts.look} if opts.look is not None else {}
+    sim = Simulator(SimConfig(track=opts.track, frame_rate=opts.frame_rate, **look), seed=opts.seed)
     vcfg = sim.config.vehicle
     expert = ExpertDriver(sim.track, vcfg, opts.expert) if opts.driver == "expert" else None
     # Laps from the start line, as the simulator's own counter: the car starts on the grid a few

@@ -37,6 +37,13 @@ def _session_arguments(p, sessions: int, speed_min: float) -> None:
     p.add_argument("--speed-min", type=positive_float, default=speed_min, help="smallest expert speed scale")
     p.add_argument("--speed-max", type=positive_float, default=1.0, help="largest expert speed scale")
     p.add_argument("--colour-jitter", type=nonneg_float, default=0.15, help="renderer colour variation (0..0.5)")
+    p.add_argument(
+        "--looks",
+        choices=("plain", "varied"),
+        default="plain",
+        help="plain: the built-in look (default); varied: a new look per session from its seed "
+        "(palette, textures, lighting, other cars; recorded in the metadata)",
+    )
 
 
 def register(subparsers) -> None:
@@ -175,7 +182,7 @@ def _collect(args) -> int:
         out=args.out, track=args.track, sessions=args.sessions, seconds=args.seconds, frame_rate=args.frame_rate,
         width=args.size[0], height=args.size[1], encoding=args.encoding, seed=args.seed, max_offset_m=args.max_offset,
         speed_min=args.speed_min, speed_max=args.speed_max, perturb_every_s=args.perturb_every,
-        colour_jitter=args.colour_jitter, progress=not args.no_progress,
+        colour_jitter=args.colour_jitter, looks=args.looks, progress=not args.no_progress,
     )  # fmt: skip
     summary = collect(cfg)
     print(json.dumps(summary, indent=2))
@@ -222,7 +229,7 @@ def _dagger(args) -> int:
         checkpoint=args.checkpoint, out=args.out, track=args.track, sessions=args.sessions, seconds=args.seconds,
         seed=args.seed, speed_min=args.speed_min, speed_max=args.speed_max, expert_share=args.expert_share,
         takeover_m=args.takeover, val_sessions=args.val_sessions, colour_jitter=args.colour_jitter,
-        progress=not args.no_progress,
+        looks=args.looks, progress=not args.no_progress,
     )  # fmt: skip
     manifest = dagger(cfg)
     rows = manifest["recording_metadata"]

@@ -8,7 +8,8 @@ EgoTracker derives from them. FrameMeta.session_time is left unset, as from an a
 clock sync, so labelling recovers frame times from the recorded datagrams.
 
 Variations, drawn per session from the seed: lateral offset of the followed line, speed scale,
-start position, renderer brightness/colour, and recoveries — every ``perturb_every_s`` (mean) the
+start position, renderer brightness/colour (and with ``looks="varied"`` a whole look: palette,
+textures, lighting, other cars; simulator.looks), and recoveries — every ``perturb_every_s`` (mean) the
 car is put back off the line with a heading error (``simulator.expert.perturb``) and the expert's
 recovery is recorded. The simulator's ground truth (pose per step on the same clock) goes to a
 sidecar ``<session>.truth.npz`` for checking label accuracy.
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -48,6 +50,9 @@ class CollectConfig(BaseModel):
     perturb_lateral_m: float = 2.5
     perturb_heading_rad: float = 0.12
     colour_jitter: float = Field(default=0.15, ge=0, le=0.5)
+    looks: Literal["plain", "varied"] = Field(
+        default="plain", description="plain: today's look; varied: a look per session from its seed"
+    )
     latency_ms: tuple[float, float] = (0.2, 0.6)
     packet_format: int = 2019
     progress: bool = True
@@ -97,12 +102,13 @@ def collect_session(cfg: CollectConfig, index: int, bar=None) -> dict:
     from protocol.messages import FrameMeta
     from protocol.recording import RecordingWriter
     from simulator.expert import ExpertConfig, ExpertDriver, perturb
+    from simulator.looks import look_metadata, session_look
     from simulator.track import load_track
-    from simulator.world import LookConfig, SimConfig, Simulator
+    from simulator.world import SimConfig, Simulator
 
     var = session_variation(cfg, index)
     steps_per_frame = max(1, round(cfg.sim_rate / cfg.frame_rate))
-    look = LookConfig(brightness=var["brightness"], colour_jitter=var["colour_jitter"])
+    look = session_look(cfg.looks, var["sim_seed"], brightness=var["brightness"], colour_jitter=var["colour_jitter"])
     try:
         track = load_track(cfg.track)
     except (OSError, ValueError) as exc:
@@ -122,6 +128,7 @@ def collect_session(cfg: CollectConfig, index: int, bar=None) -> dict:
         "frame_rate_hz": str(cfg.sim_rate / steps_per_frame),
         **camera_metadata(sim.config.camera),
         **{k: str(v) for k, v in var.items()},
+        **look_metadata(cfg.looks, look),  # what the frames show (the varied look's every parameter)
     }
     st = sim.reset(progress=var["start_fraction"] * track.length, speed=None)
     expert.reset()
@@ -180,7 +187,7 @@ def collect_session(cfg: CollectConfig, index: int, bar=None) -> dict:
         **{k: np.asarray(v) for k, v in truth.items()},
     )
     return {"path": str(path), "frames": frame_id, "episodes": episode + 1, "laps": len(sim.lap_times), **var,
-            "dropped": {k: v["dropped"] for k, v in stats.items()}}  # fmt: skip
+            "looks": cfg.looks, "dropped": {k: v["dropped"] for k, v in stats.items()}}  # fmt: skip
 
 
 def collect(cfg: CollectConfig) -> dict:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -41,6 +42,9 @@ class DaggerConfig(BaseModel):
     takeover_s: float = Field(default=1.5, gt=0)
     crash_m: float = Field(default=6.0, gt=0, description="this far outside: reset onto the racing line")
     colour_jitter: float = Field(default=0.15, ge=0, le=0.5)
+    looks: Literal["plain", "varied"] = Field(
+        default="plain", description="plain: today's look; varied: a look per session from its seed"
+    )
     val_sessions: int = Field(default=1, ge=0, description="sessions held out for validation")
     gamma_s: float = 0.3
     min_lookahead_m: float = 6.0
@@ -91,13 +95,15 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
 
     from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot, context_batch
     from simulator.expert import ExpertConfig, ExpertDriver
+    from simulator.looks import look_metadata
+    from simulator.looks import session_look as draw_look
     from simulator.track import load_track
-    from simulator.world import LookConfig, SimConfig, Simulator
+    from simulator.world import SimConfig, Simulator
 
     md = model.metadata
     var = session_look(cfg, index)
     track = load_track(cfg.track)
-    look = LookConfig(brightness=var["brightness"], colour_jitter=var["colour_jitter"])
+    look = draw_look(cfg.looks, var["sim_seed"], brightness=var["brightness"], colour_jitter=var["colour_jitter"])
     frame_rate = float(md.extra.get("frame_rate_hz", 60.0))
     sim = Simulator(SimConfig(track=cfg.track, frame_rate=frame_rate, look=look), seed=var["sim_seed"], track=track)
     expert_cfg = ExpertConfig(speed_scale=var["speed_scale"])
@@ -157,7 +163,7 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
             bar.update(1)
     arrays = {k: np.asarray(v) for k, v in out.items()}
     summary = {
-        "session": index, **var, "frames": steps, "model_frames": model_frames, "takeovers": takeovers,
+        "session": index, **var, **look_metadata(cfg.looks, look), "frames": steps, "model_frames": model_frames, "takeovers": takeovers,
         "resets": resets, "distance_m": float(st.total_distance),
     }  # fmt: skip
     return {"arrays": arrays, "summary": summary}
