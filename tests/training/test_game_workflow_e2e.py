@@ -41,7 +41,9 @@ HORIZON_S, POINTS = 1.4, 60
 # up to ≈ 0.5 m (measured 0.51 m).
 ALONG_TOL_M, ACROSS_TOL_M = 0.05, 0.20  # cubic reference: ego x, ego y
 LINEAR_TOL_M = 0.75  # linear reference: distance
-FRAME_TIME_TOL_S = 0.030  # a frame's session time vs the sender's clock at its capture (p95; loopback)
+# a frame's session time vs the sender's clock at its capture instant, p95 (loopback, kernel receive
+# stamps; measured 0.08 ms for every frame: the sender keeps its schedule, the fit finds it)
+FRAME_TIME_TOL_S = 0.010
 
 pytestmark = pytest.mark.skipif(not CAPTURE.is_file(), reason=f"no capture at {CAPTURE}")
 
