@@ -24,7 +24,7 @@ In the loop the server runs with one intra-op thread (`--threads 1`: one core, a
 cores with the other roles); for the 4 cars with its own choice (`--cars-threads 0`), as a server
 box would. The inference path is its own `auto` choice.
 
-    .venv/bin/python benchmarks/bench_loop.py [--configs bezier bezier_no3d] [--seconds 15]
+    .venv/bin/python benchmarks/bench_loop.py [--configs bezier bezier_stream3d bezier_no3d] [--seconds 15]
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 PAPER_LOOP_MS = 61.0
-TARGETS = {"bezier": (16.7, 25.0), "bezier_no3d": (8.0, None)}
+# frame → command applied (ms): p50, p99; bezier_stream3d: issue 15 on an AVX2-only 2-core CPU
+TARGETS = {"bezier": (16.7, 25.0), "bezier_stream3d": (16.7, None), "bezier_no3d": (8.0, None)}
 
 
 def checkpoint_for(name: str, out: Path) -> tuple[Path, str]:
@@ -283,7 +284,7 @@ def report(name: str, origin: str, r: dict, base: dict | None, base_accel: str) 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--configs", nargs="+", default=["bezier", "bezier_no3d"])
+    ap.add_argument("--configs", nargs="+", default=["bezier", "bezier_stream3d", "bezier_no3d"])
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--warm", type=float, default=3.0)
     ap.add_argument("--cars", type=int, default=4)
