@@ -82,6 +82,15 @@ def calibrate(args: argparse.Namespace) -> dict:
     from capture_agent.resize import FrameProcessor
     from protocol.errors import UsageError
 
+    ref = None
+    if args.reference is not None:  # checked before any source opens
+        import numpy as np
+
+        if not args.reference.is_file():
+            raise UsageError(f"no reference image at {args.reference}")
+        ref = cv2.imdecode(np.fromfile(args.reference, np.uint8), cv2.IMREAD_COLOR)  # no OpenCV warning line
+        if ref is None:
+            raise UsageError(f"cannot read {args.reference} as an image")
     ckpt = _checkpoint(args.checkpoint)
     meta = cal.read_checkpoint_metadata(ckpt)
     model, notes = cal.model_camera(meta)
@@ -97,10 +106,7 @@ def calibrate(args: argparse.Namespace) -> dict:
         notes.append(f"source pitch assumed the model's ({model.pitch_deg:g} deg): else --source-horizon-row")
     crop = cal.crop_for(model, src)
     model_input = FrameProcessor((model.width, model.height), crop.roi)(frame)
-    if args.reference is not None:
-        ref = cv2.imread(str(args.reference), cv2.IMREAD_COLOR)
-        if ref is None:
-            raise UsageError(f"cannot read {args.reference} as an image")
+    if ref is not None:
         view = cv2.cvtColor(cv2.resize(ref, (model.width, model.height), interpolation=cv2.INTER_AREA),
                             cv2.COLOR_BGR2RGB)  # fmt: skip
     else:

@@ -157,3 +157,25 @@ def test_the_crop_of_a_large_render_is_the_models_native_render() -> None:
 def test_calibrate_user_mistakes_are_one_line(tmp_path, args) -> None:
     r = _calibrate(*args, "--out", str(tmp_path / "x.png"), "--timeout", "2")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_calibrate_shows_a_reference_training_view(tmp_path) -> None:
+    video = tmp_path / "v.avi"
+    _video(video, 640, 360, frames=2)
+    ref = np.zeros((66, 200, 3), np.uint8)
+    ref[:, :100] = (10, 200, 30)  # RGB: green left half, blue right half
+    ref[:, 100:] = (20, 40, 220)
+    cv2.imwrite(str(tmp_path / "ref.png"), cv2.cvtColor(ref, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "cal.png"
+    r = _calibrate("--frame-source", f"video:{video}", "--reference", str(tmp_path / "ref.png"), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    tx, ty, tw, th = json.loads(r.stdout)["layout"]["training_view"]
+    png = cv2.cvtColor(cv2.imread(str(out), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(png[ty : ty + th, tx : tx + tw][1::3, 1::3], ref)
+    bad = _calibrate("--frame-source", f"video:{video}", "--reference", str(tmp_path / "none.png"),
+                     "--out", str(tmp_path / "x.png"))  # fmt: skip
+    assert bad.returncode == 2 and "no reference image" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    (tmp_path / "junk.png").write_bytes(b"not an image")
+    bad = _calibrate("--frame-source", f"video:{video}", "--reference", str(tmp_path / "junk.png"),
+                     "--out", str(tmp_path / "x.png"))  # fmt: skip
+    assert bad.returncode == 2 and "cannot read" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
