@@ -179,3 +179,33 @@ def test_calibrate_shows_a_reference_training_view(tmp_path) -> None:
     bad = _calibrate("--frame-source", f"video:{video}", "--reference", str(tmp_path / "junk.png"),
                      "--out", str(tmp_path / "x.png"))  # fmt: skip
     assert bad.returncode == 2 and "cannot read" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+_BLOCKED_RUN = """
+import json, sys
+from importlib.abc import MetaPathFinder
+BLOCKED = json.loads(sys.argv[1])
+class Block(MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if any(name == b or name.startswith(b + ".") for b in BLOCKED):
+            raise ImportError(f"blocked: {name}")
+sys.meta_path.insert(0, Block())
+from launcher.main import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def test_calibrate_runs_without_torch_or_posix_only_modules(tmp_path) -> None:
+    """As on the Windows game host: no torch, none of the POSIX-only modules (simulator included: its
+    renderer draws the training view)."""
+    video = tmp_path / "v.avi"
+    _video(video, 640, 360, frames=2)
+    blocked = ["torch", "fcntl", "resource", "termios", "pty", "grp", "pwd", "_posixshmem",
+               "multiprocessing.resource_tracker", "protocol.shm"]  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-c", _BLOCKED_RUN, json.dumps(blocked), "calibrate", "--frame-source", f"video:{video}",
+         "--out", str(tmp_path / "c.png")],
+        cwd=REPO, capture_output=True, text=True, timeout=90,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["roi"] == "0,74,640,211" and (tmp_path / "c.png").is_file()
