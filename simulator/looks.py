@@ -6,7 +6,8 @@ stays the same. ``varied_look(seed)`` keeps the plain look's structure (which su
 keeps each surface distinguishable: grass and asphalt differ in colour by a bound, kerbs are light
 or saturated against the asphalt, the limit lines stay light.
 
-    python -m simulator.looks sheet docs/img/looks.png --seeds 0 1 2 3 4 5   # a contact sheet
+    python -m simulator.looks sheet OUT.png --seeds 0 1 2 3 4 5 --track builtin   # a contact sheet
+    python -m simulator.looks show 3                                             # one look as JSON
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def varied_look(seed: int, brightness: float | None = None, colour_jitter: float
         "kerb_white": kerb_b,
         "barrier": barrier,
         "ad_a": ads[0],
-        "ad_b": ads[1],
+        "ad_b": barrier,  # every third panel is bare barrier (the plain look's white ones)
         "ad_c": ads[2],
         "stand": _hsv(r.uniform(0, 1), r.uniform(0, 0.3), r.uniform(0.35, 0.65)),
     }
@@ -120,19 +121,25 @@ def look_metadata(looks: str, look: LookConfig) -> dict[str, str]:
 
 
 def contact_sheet(
-    out: Path, seeds: list[int], track: str = "builtin", size: tuple[int, int] = (320, 180), cols: int = 3
+    out: Path, seeds: list[int], tracks: list[str], size: tuple[int, int] = (320, 180), cols: int = 3
 ) -> Path:
-    """A grid of the driver's view in each seed's varied look, each from a different point of the lap."""
+    """A grid of the driver's view in each seed's varied look, tile k on ``tracks[k % len(tracks)]``,
+    each from a different point of its lap."""
     import cv2
 
+    from simulator.track import load_track
     from simulator.world import SimConfig, Simulator
 
+    loaded = {t: load_track(t) for t in dict.fromkeys(tracks)}
     tiles = []
     for k, seed in enumerate(seeds):
-        sim = Simulator(SimConfig(track=track, look=varied_look(seed)), seed=seed)
+        name = tracks[k % len(tracks)]
+        sim = Simulator(SimConfig(track=name, look=varied_look(seed)), seed=seed, track=loaded[name])
         sim.reset(progress=(0.1 + 0.37 * k) % 1.0 * sim.track.length, speed=40.0)
         img = sim.render(*size)
-        cv2.putText(img, f"seed {seed}", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        label = f"seed {seed}, {Path(name).name}"
+        cv2.putText(img, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(img, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(img)
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
@@ -148,7 +155,12 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("sheet", help="write a PNG contact sheet of varied looks")
     p.add_argument("out", type=Path, help="PNG file to write")
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(6)), help="look seeds (default 0..5)")
-    p.add_argument("--track", default="builtin", help="built-in name, a TUMFTM CSV or a trackfile prefix")
+    p.add_argument(
+        "--track",
+        nargs="+",
+        default=["builtin"],
+        help="tracks (built-in name, TUMFTM CSV or trackfile prefix), used in turn by the tiles",
+    )
     p.add_argument("--cols", type=int, default=3, help="tiles per row (default 3)")
     p = sub.add_parser("show", help="print the varied look of a seed as JSON")
     p.add_argument("seed", type=int, help="look seed")

@@ -108,6 +108,14 @@ EXTRA_PALETTE = {
     "car_5": (250, 210, 30),
 }
 _CAR_COLOURS = 6
+_CAR_L = np.array([-2.6, -2.6, 2.6, 2.6])  # corner offsets along the car (m)
+_CAR_W = np.array([0.95, -0.95, -0.95, 0.95])  # and to its left
+_CAR_FACE_AXIS = np.array([0, 1, 0, 1])  # faces rear, right, front, left: normal along the car (0) or across (1)
+_CAR_FACE_SIGN = np.array([-1.0, -1.0, 1.0, 1.0])
+_CAR_NEXT = np.array([1, 2, 3, 0])  # the other end of each face's bottom edge
+_CAR_Y = np.array([0.0, 0.25, 0.95, 0.5])[:, None, None]  # ground, top of the tyres, roof, middle
+_CAR_QY = np.array([[0, 0, 1, 1], [1, 1, 2, 2]])  # (band, corner) → height index
+_CAR_QE = np.array([[0, 1, 1, 0], [0, 1, 1, 0]])  # (band, corner) → edge end a (0) or b (1)
 
 
 class Renderer:
@@ -251,6 +259,7 @@ class Renderer:
         self._light_rows128 = 128.0 * (1.0 - self._haze_alpha[rows])
         self._light_az = np.arctan((np.arange(0, self.w, step) - self.cx) / self.fx)
         self._sun_az = az
+        self._light_cache: dict[int, np.ndarray] = {}
         if look.ground_grain > 0 and h > 1:
             self._build_grain()
         r = self._rng2
@@ -390,7 +399,8 @@ class Renderer:
 
         # Vertical things, far to near.
         quads, depths, colours = [], [], []
-        normals: list[np.ndarray] = []  # world (x, z) normal of each quad's lit face (varied looks' shading)
+        lit = look.sun_strength > 0
+        normals: list[np.ndarray] = []  # world (x, z) normal of each quad's lit face (when lit by a sun)
         everywhere = np.ones(len(idx), dtype=bool)
         for side in ("l", "r"):
             q, dq, qi = self._walls("barrier_" + side, everywhere, 0.0, 1.1)
@@ -398,18 +408,21 @@ class Renderer:
             depths.append(dq)
             colours.append(self._ad_colour_idx[self.ad_kind[idx[qi]]])
             facing = -1.0 if side == "l" else 1.0  # the face toward the track
-            normals.append(facing * tr.centre.normal[idx[qi]])
+            if lit:
+                normals.append(facing * tr.centre.normal[idx[qi]])
             stand = (self.stand_l if side == "l" else self.stand_r)[idx]
             q, dq, qi = self._walls("stand_" + side, stand, 0.0, 9.0)
             quads.append(q)
             depths.append(dq + 0.01)
             colours.append(np.full(len(dq), self._cidx["stand"]))
-            normals.append(facing * tr.centre.normal[idx[qi]])
+            if lit:
+                normals.append(facing * tr.centre.normal[idx[qi]])
             q, dq, qi = self._walls("stand_" + side, stand, 9.0, 10.5)
             quads.append(q)
             depths.append(dq)
             colours.append(np.full(len(dq), self._cidx["stand_roof"]))
-            normals.append(facing * tr.centre.normal[idx[qi]])
+            if lit:
+                normals.append(facing * tr.centre.normal[idx[qi]])
             k = self._k["post_" + side]
             pi = np.nonzero(self.post_at[idx] & (self._fw[k] > 1.0))[0]
             if len(pi):
@@ -423,13 +436,15 @@ class Renderer:
                 quads.append(np.stack([m - hw, m + hw, t + hw, t - hw], axis=1))
                 depths += [dg, dg - 0.001]
                 colours += [np.full(len(pi), self._cidx["post"]), np.full(len(pi), self._cidx["post_top"])]
-                normals += [np.tile(-self.f, (len(pi), 1))] * 2  # posts show the camera their lit or shaded side
+                if lit:  # posts show the camera their lit or shaded side
+                    normals += [np.tile(-self.f, (len(pi), 1))] * 2
         if look.cars:
             q, dq, cq, nq = self._cars(state)
             quads.append(q)
             depths.append(dq)
             colours.append(cq)
-            normals.append(nq)
+            if lit:
+                normals.append(nq)
         q_all = np.concatenate(quads)
         d_all = np.concatenate(depths)
         c_all = np.concatenate(colours).astype(int)
@@ -444,7 +459,7 @@ class Renderer:
             & (size[:, 0] * size[:, 1] >= 0.5)
         )
         q_all, d_all, c_all = q_all[keep].astype(np.int32), d_all[keep], c_all[keep]
-        if look.sun_strength > 0:  # each face lit by the sun or in its shade
+        if lit:  # each face lit by the sun or in its shade
             shade = 1.0 + 0.5 * look.sun_strength * (np.concatenate(normals)[keep] @ self._sun)
             palette = np.clip(self._palette_arr[c_all] * shade[:, None], 0, 255).astype(int).tolist()
             c_all = np.arange(len(c_all))
@@ -512,10 +527,17 @@ class Renderer:
 
     def _light(self, img: np.ndarray, yaw: float) -> None:
         """Brighter toward the sun across the image; haze toward the horizon (a colour blended by row)."""
-        gain = 1.0 + (0.18 * self.look.sun_strength) * np.cos(self._light_az + (yaw - self._sun_az))
-        # A smooth map: computed coarse, stretched over width × 3 channels (128 = 1.0; gain ≤ 1.18).
-        m8 = np.outer(self._light_rows128, gain).astype(np.uint8)
-        m8 = cv2.resize(m8, (3 * self.w, self.h), interpolation=cv2.INTER_LINEAR)
+        # The map depends on the sun's bearing only: 512 bearings, the last few kept (yaw turns slowly).
+        b = math.floor((yaw - self._sun_az) * (512 / (2 * math.pi)) + 0.5) % 512
+        m8 = self._light_cache.get(b)
+        if m8 is None:
+            gain = 1.0 + (0.18 * self.look.sun_strength) * np.cos(self._light_az + b * (2 * math.pi / 512))
+            # A smooth map: computed coarse, stretched over width × 3 channels (128 = 1.0; gain ≤ 1.18).
+            m8 = np.outer(self._light_rows128, gain).astype(np.uint8)
+            m8 = cv2.resize(m8, (3 * self.w, self.h), interpolation=cv2.INTER_LINEAR)
+            if len(self._light_cache) >= 4:
+                self._light_cache.pop(next(iter(self._light_cache)))
+            self._light_cache[b] = m8
         flat = img.reshape(self.h, 3 * self.w)
         cv2.multiply(flat, m8, dst=flat, scale=1.0 / 128.0)
         if self.look.haze > 0:
@@ -526,47 +548,30 @@ class Renderer:
         faces (a dark tyre band under the body) as quads for the painter's sort."""
         tr, c = self.track, self.track.centre
         s = state.lap_distance + self._car_gap + self._car_amp * np.sin(self._car_omega * state.time + self._car_phase)
-        i = np.asarray(c.index(np.mod(s, tr.length)), dtype=int)
-        lat = np.where(self._car_lat > 0, self._car_lat * (tr.w_left[i] - 1.3), self._car_lat * (tr.w_right[i] - 1.3))
+        i = c.index(s)
+        lat = self._car_lat * np.where(self._car_lat > 0, tr.w_left[i], tr.w_right[i]) - 1.3 * self._car_lat
         centre = c.xy[i] + c.normal[i] * lat[:, None]
-        t = np.stack([np.cos(c.heading[i]), np.sin(c.heading[i])], axis=1)
-        left = np.stack([t[:, 1], -t[:, 0]], axis=1)
-        hl, hw = 2.6, 0.95
-        corners = np.stack(
-            [
-                centre - t * hl + left * hw,
-                centre - t * hl - left * hw,
-                centre + t * hl - left * hw,
-                centre + t * hl + left * hw,
-            ],
-            axis=1,
-        )  # (N, 4, 2): back-left, back-right, front-right, front-left
+        t = c.tangent[i]
+        left = c.normal[i]  # the centre line's left, the car's left (it drives along the track)
+        # Corners back-left, back-right, front-right, front-left (one winding: a face is seen from
+        # outside when the camera is to the left of its edge a → b in camera (forward, right) axes).
+        corners = centre[:, None, :] + t[:, None, :] * _CAR_L[None, :, None] + left[:, None, :] * _CAR_W[None, :, None]
         d = corners - self.eye
-        fw, rt = d @ self.f, d @ self.r
-        ok = np.all(fw > 1.5, axis=1)
-        a_idx, b_idx = np.array([0, 1, 2, 3]), np.array([1, 2, 3, 0])
-        mid = 0.5 * (corners[:, a_idx] + corners[:, b_idx])  # (N, 4, 2) edge midpoints
-        nrm = mid - centre[:, None, :]
-        nrm /= np.linalg.norm(nrm, axis=2, keepdims=True)
-        seen = (np.einsum("nkj,nkj->nk", mid - self.eye, nrm) < 0) & ok[:, None]
+        fw, rt = d @ self.f, d @ self.r  # (N, 4)
+        fb, rb = fw[:, _CAR_NEXT], rt[:, _CAR_NEXT]
+        seen = ((fb - fw) * -rt - (rb - rt) * -fw > 0) & (fw.min(axis=1) > 1.5)[:, None]
         n_i, k_i = np.nonzero(seen)
         if not len(n_i):
             return np.zeros((0, 4, 2)), np.zeros(0), np.zeros(0, int), np.zeros((0, 2))
-        fa, ra = fw[n_i, a_idx[k_i]], rt[n_i, a_idx[k_i]]
-        fb, rb = fw[n_i, b_idx[k_i]], rt[n_i, b_idx[k_i]]
-        ys = np.array([0.0, 0.25, 0.95, 0.5])[:, None, None]  # ground, top of the tyres, roof, middle
-        uv, dep = self._uv(np.stack([fa, fb])[None], np.stack([ra, rb])[None], ys)  # (4, 2, M, 2), (4, 2, M)
+        m = len(n_i)
+        nn, kk = np.concatenate([n_i, n_i]), np.concatenate([k_i, _CAR_NEXT[k_i]])
+        uv, dep = self._uv(fw[nn, kk].reshape(1, 2, m), rt[nn, kk].reshape(1, 2, m), _CAR_Y)  # (4, 2, M, 2)
         depth = 0.5 * (dep[3, 0] + dep[3, 1])
-        low = np.stack([uv[0, 0], uv[0, 1], uv[1, 1], uv[1, 0]], axis=1)
-        body = np.stack([uv[1, 0], uv[1, 1], uv[2, 1], uv[2, 0]], axis=1)
-        tyre = np.full(len(n_i), self._cidx["car_tyre"])
-        normals = nrm[n_i, k_i]
-        return (
-            np.concatenate([low, body]),
-            np.concatenate([depth, depth]),
-            np.concatenate([tyre, self._car_colour[n_i]]),
-            np.concatenate([normals, normals]),
-        )
+        # Tyre band (ground → 0.25 m) then body (0.25 → 0.95 m): corners a-low, b-low, b-high, a-high.
+        quads = uv[_CAR_QY, _CAR_QE].transpose(0, 2, 1, 3).reshape(2 * m, 4, 2)
+        normals = np.where(_CAR_FACE_AXIS[k_i, None] == 0, t[n_i], left[n_i]) * _CAR_FACE_SIGN[k_i, None]
+        colours = np.concatenate([np.full(m, self._cidx["car_tyre"]), self._car_colour[n_i]])
+        return quads, np.concatenate([depth, depth]), colours, np.concatenate([normals, normals])
 
     def _treeline(self, img: np.ndarray, yaw: float, horizon: float) -> None:
         u = np.arange(0, self.w + 1, max(1, self.w // 160), dtype=float)
