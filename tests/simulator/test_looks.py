@@ -256,3 +256,28 @@ def test_collect_varied_records_its_look(tmp_path):
     assert meta["looks"] == "plain"
     s0 = plain["sessions"][0]
     assert LookConfig(**json.loads(meta["look"])) == LookConfig(brightness=s0["brightness"], colour_jitter=0.15)
+
+
+SHIPPED = REPO / "inference_server" / "checkpoints" / "bezier_no3d.pt"
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="shipped checkpoint missing")
+def test_dagger_varied_frames_show_the_recorded_look(tmp_path):
+    """Each session's look is in the manifest, and the session's first frame is that look rendered
+    from the session's start (a simulator rebuilt here from the recorded parameters)."""
+    from training.dagger import DaggerConfig, dagger
+    from training.dataset import LabelledDataset
+
+    cfg = DaggerConfig(checkpoint=SHIPPED, out=tmp_path / "dg", sessions=2, seconds=0.2, looks="varied", progress=False)
+    manifest = dagger(cfg)
+    ds = LabelledDataset.open(tmp_path / "dg")
+    first = 0
+    for row, n in zip(manifest["recording_metadata"], manifest["recording_frames"], strict=True):
+        assert row["looks"] == "varied"
+        look = LookConfig(**json.loads(row["look"]))
+        assert look == varied_look(row["sim_seed"], brightness=row["brightness"], colour_jitter=0.15)
+        sim = Simulator(SimConfig(look=look, frame_rate=manifest["frame_rate_hz"]), seed=row["sim_seed"])
+        sim.reset(progress=row["start_fraction"] * sim.track.length, speed=None)
+        frame = np.asarray(ds.frames[first])
+        assert np.array_equal(frame, sim.render(frame.shape[1], frame.shape[0]))
+        first += n
