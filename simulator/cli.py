@@ -83,6 +83,8 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"--screen-size: {exc}") from None
     from simulator.looks import session_look
 
+    if args.look_seed is not None and args.looks == "plain":
+        raise UsageError("--look-seed draws a varied look: add --looks varied")
     look_seed = args.seed if args.look_seed is None else args.look_seed
     opts = RunOptions(
         look=session_look(args.looks, look_seed) if args.looks != "plain" else None,

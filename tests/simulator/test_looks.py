@@ -233,8 +233,10 @@ def test_sim_looks_flag_writes_varied_snapshots(tmp_path):
         assert shots[name].shape == (66, 200, 3)
     assert np.array_equal(shots["v3"], shots["v3b"])
     assert not np.array_equal(shots["v3"], shots["plain"]) and not np.array_equal(shots["v3"], shots["v4"])
-    p = _run("sim", "--looks", "sunny")
-    assert p.returncode == 2 and "--looks" in p.stderr and "Traceback" not in p.stderr
+    for bad, needle in ((["--looks", "sunny"], "--looks"), (["--look-seed", "3"], "--looks varied")):
+        p = _run("sim", "--no-progress", "--max-time", "1", *bad)
+        assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr, p.stderr
+        assert len(p.stderr.strip().splitlines()) <= 2
 
 
 def test_collect_varied_records_its_look(tmp_path):
