@@ -39,6 +39,12 @@ def register(subparsers) -> None:
     p.add_argument(
         "--warmup-iters", type=nonneg_int, help="windows run through the model before declaring ready (default 5)"
     )
+    p.add_argument(
+        "--shard",
+        choices=["auto", "all"],
+        help="auto (default): with several servers alive, serve only the cars rendezvous hashing gives this one "
+        "(by --name; a car moves within the 1 s lease when its server leaves); all: serve every car",
+    )
     p.add_argument("--max-batch", type=positive_int, help="most cars in one batched model call (default 16)")
     p.add_argument(
         "--idle-timeout",
@@ -96,6 +102,7 @@ _FLAGS = (
     "threads",
     "warmup_iters",
     "max_batch",
+    "shard",
     "idle_timeout_s",
     "max_frame_gap",
     "deadline_ms",

@@ -40,6 +40,11 @@ class ServerSettings(LayeredSettings):
     warmup_iters: int = Field(default=5, ge=0)
     max_batch: int = Field(default=16, ge=1, description="most cars in one head batch")
     max_cars: int = Field(default=64, ge=1, description="frames of further cars are dropped")
+    shard: Literal["auto", "all"] = Field(
+        default="auto",
+        description="auto: several live servers split the cars by rendezvous hashing over their liveliness "
+        "tokens (alive/server/<name>: names must be unique); all: serve every car (docs/scale-out.md)",
+    )
     idle_timeout_s: float = Field(default=2.0, gt=0, description="a car silent this long loses its session")
     max_frame_gap: int = Field(default=1, ge=1, description="a frame-id jump above this resets the window")
     max_time_gap_s: float = Field(default=0.5, gt=0, description="a capture-time jump above this resets the window")

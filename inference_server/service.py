@@ -124,7 +124,7 @@ class InferenceService:
             self.session = session
         else:
             self.open_session()
-        self.node = ZenohNode(self.pipeline, self.session, self.settings.name, self.settings.token)
+        self.node = ZenohNode(self.pipeline, self.session, self.settings.name, self.settings.token, self.settings.shard)
         self.node.start()
         self.ready = True
         self.phase = "ready"
@@ -136,8 +136,11 @@ class InferenceService:
         drops = sum(s.get() for s in _samples(self.metrics.frames_dropped))
         if self.engine is None or self.pipeline is None:
             return f"server {self.settings.name}: {self.phase}"
+        shard = ""
+        if self.node is not None and self.node.shard.mode == "auto":
+            shard = f" (sharded over {len(self.node.shard.live())} live server(s))"
         return (
-            f"server {self.settings.name}: {len(self.pipeline.sessions)} car(s), {r['rate_hz']:.1f} pred/s, "
+            f"server {self.settings.name}: {len(self.pipeline.sessions)} car(s){shard}, {r['rate_hz']:.1f} pred/s, "
             f"p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (capture→publish), dropped {int(drops)}, "
             f"deadline misses {int(self.metrics.registry.get_sample_value('deepracing_server_deadline_misses_total') or 0)}, "
             f"{self.engine.accel} on {self.engine.device}"

@@ -1,5 +1,11 @@
 """The Zenoh side of the server: frames in (latest-only per car), predictions out, a queryable, liveliness.
 
+Several servers share the cars (``shard="auto"``, docs/scale-out.md): each watches the others'
+liveliness tokens and serves only the cars that rendezvous hashing gives it
+(:mod:`inference_server.sharding`); a frame of another server's car is dropped in the callback,
+before anything is decoded, and a predict query for it gets no reply from this server (the
+queryables are declared incomplete, so a query reaches every server and only the owner answers).
+
 The subscriber callback only files the payload under its car (keeping at most C frames per car —
 older ones can never be in the next window — and counting what it drops), so a slow model never
 builds a backlog; one worker thread runs :class:`Pipeline.step` on whatever is pending.
@@ -19,6 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from inference_server.pipeline import Arrival, Pipeline
+from inference_server.sharding import Shard
 from inference_server.window import InputError, decode_window, to_rgb
 from protocol import keys
 from protocol.messages import Prediction
@@ -27,8 +34,10 @@ log = logging.getLogger("deepracing.server")
 
 
 class ZenohNode:
-    def __init__(self, pipeline: Pipeline, session, name: str, token: str | None = None):
+    def __init__(self, pipeline: Pipeline, session, name: str, token: str | None = None, shard: str = "auto"):
         self.pipeline = pipeline
+        self.shard = Shard(name, shard)
+        self.not_owned = 0  # frames of cars another server owns, dropped undecoded
         self._token_bytes = token.encode() if token is not None else None
         self.session = session
         self.name = name
@@ -42,17 +51,33 @@ class ZenohNode:
         self._token = None
         self._sub = None
         self._queryable = None
+        self._live_sub = None
         self.errors = 0
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        if self.shard.mode == "auto":
+            self._live_sub = self.session.liveliness().declare_subscriber(
+                keys.alive_pattern("server"), self._on_server, history=True
+            )
         self._sub = self.session.declare_subscriber(keys.all_cars(keys.FRAME), self._on_frame)
         self._queryable = self.session.declare_queryable(keys.predict_query("*"), self._on_query)
         self._worker = threading.Thread(target=self._run, name="deepracing-serve", daemon=True)
         self._worker.start()
 
     def declare_ready(self) -> None:
-        """Readiness = the liveliness token; declared only after warm-up."""
+        """Readiness = the liveliness token; declared only after warm-up.
+
+        Sharded, the servers already alive are read first (a synchronous liveliness get, besides the
+        subscriber's history), so a server joining a fleet does not serve every car for the moment
+        before it has heard of the others.
+        """
+        if self.shard.mode == "auto":
+            with contextlib.suppress(Exception):  # best effort: the subscriber's history follows anyway
+                for reply in self.session.liveliness().get(keys.alive_pattern("server"), timeout=1.0):
+                    if reply.ok is not None:
+                        self.shard.server_up(_server_name(reply.ok.key_expr))
+            self.shard.join()
         self._token = self.session.liveliness().declare_token(keys.alive("server", self.name))
 
     def stop(self) -> None:
@@ -62,11 +87,24 @@ class ZenohNode:
         if self._worker:
             self._worker.join(timeout=5)
         self._queries.shutdown(wait=True, cancel_futures=True)
-        for ent in (self._token, self._sub, self._queryable, *self._publishers.values()):
+        self.shard.leave()
+        for ent in (self._token, self._live_sub, self._sub, self._queryable, *self._publishers.values()):
             if ent is not None:
                 with contextlib.suppress(Exception):  # the session may already be closing
                     ent.undeclare()
         self._publishers.clear()
+
+    # ------------------------------------------------------------ sharding
+    def _on_server(self, sample) -> None:
+        import zenoh
+
+        name = _server_name(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.shard.server_up(name)
+            log.info("server %s alive: %d live, cars re-hashed", name, len(self.shard.live()))
+        else:
+            self.shard.server_down(name)
+            log.warning("server %s gone: %d live, its cars re-hashed", name, len(self.shard.live()))
 
     # ------------------------------------------------------------ frames
     def _on_frame(self, sample) -> None:
@@ -75,6 +113,9 @@ class ZenohNode:
             car = keys.check_car_id(keys.car_of(str(sample.key_expr)))
         except ValueError:
             self.pipeline.drop("bad_car_id")
+            return
+        if not self.shard.owns(car):
+            self.not_owned += 1
             return
         payload = sample.payload.to_bytes()
         with self._cond:
@@ -140,6 +181,9 @@ class ZenohNode:
         return hmac.compare_digest(given, self._token_bytes)
 
     def _on_query(self, query) -> None:
+        if not self.shard.owns(_query_car(query.key_expr)):
+            query.drop()  # the car's owner answers; this server sends no reply (the query finalises)
+            return
         if not self._authorized(query):
             self.pipeline.metrics.queries.labels("zenoh", "unauthorized").inc()
             msg = "missing or wrong token: send it as the query's attachment or its token= parameter"
@@ -171,3 +215,14 @@ class ZenohNode:
             query.reply_err(json.dumps({"error": {"code": "internal", "message": str(exc)}}).encode())
         finally:
             query.drop()
+
+
+def _server_name(key_expr) -> str:
+    """``deepracing/v1/alive/server/<name>`` → ``<name>``."""
+    return str(key_expr).rsplit("/", 1)[-1]
+
+
+def _query_car(key_expr) -> str:
+    """The car chunk of a predict query's key (a wildcard chunk too: it hashes like any car id, so one server answers)."""
+    parts = str(key_expr).split("/")
+    return parts[2] if len(parts) > 2 else str(key_expr)
