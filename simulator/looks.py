@@ -101,7 +101,7 @@ def varied_look(seed: int, brightness: float | None = None, colour_jitter: float
         sun_strength=float(r.uniform(0.1, 0.7)),
         haze=float(r.uniform(0.0, 0.45)) if r.random() < 0.6 else 0.0,
         haze_rgb=tuple(int(v) for v in np.clip(sky_horizon, 150, 235)),
-        cars=int(r.integers(0, 4)),
+        cars=int(r.integers(1, 4)) if r.random() < 0.5 else 0,
         show_cockpit=True,
     )
 

@@ -108,6 +108,7 @@ EXTRA_PALETTE = {
     "car_5": (250, 210, 30),
 }
 _CAR_COLOURS = 6
+_GRAIN_TEXELS = 256.0  # the grain texture's period
 _CAR_L = np.array([-2.6, -2.6, 2.6, 2.6])  # corner offsets along the car (m)
 _CAR_W = np.array([0.95, -0.95, -0.95, 0.95])  # and to its left
 _CAR_FACE_AXIS = np.array([0, 1, 0, 1])  # faces rear, right, front, left: normal along the car (0) or across (1)
@@ -232,6 +233,10 @@ class Renderer:
         img = np.repeat(col[:, None, :], self.w, axis=1)
         return img.astype(np.uint8)
 
+    def _shade(self, normal: np.ndarray) -> np.ndarray:
+        """Light on faces with these world (x, z) normals: brighter facing the sun, darker away."""
+        return 1.0 + 0.5 * self.look.sun_strength * (normal @ self._sun)
+
     def _horizon(self) -> float:
         return self.cy + self.fx * math.tan(math.radians(self.cam.pitch_deg))
 
@@ -240,6 +245,9 @@ class Renderer:
         look, h = self.look, self.h
         az = math.radians(look.sun_azimuth_deg)
         self._sun = np.array([math.cos(az), math.sin(az)])
+        # Walls face the track: the left side's faces look along -normal, the right side's along +normal.
+        nrm = self.track.centre.normal
+        self._wall_shade = {"l": self._shade(-nrm), "r": self._shade(nrm)}
         # Forward ground distance of each image row (inf above the horizon): on a flat plane a row is a distance.
         a = (self.cy - np.arange(h)) / self.fx
         th = math.radians(self.cam.pitch_deg)
@@ -400,29 +408,28 @@ class Renderer:
         # Vertical things, far to near.
         quads, depths, colours = [], [], []
         lit = look.sun_strength > 0
-        normals: list[np.ndarray] = []  # world (x, z) normal of each quad's lit face (when lit by a sun)
+        shades: list[np.ndarray] = []  # each quad's light (when lit by a sun)
         everywhere = np.ones(len(idx), dtype=bool)
         for side in ("l", "r"):
             q, dq, qi = self._walls("barrier_" + side, everywhere, 0.0, 1.1)
             quads.append(q)
             depths.append(dq)
             colours.append(self._ad_colour_idx[self.ad_kind[idx[qi]]])
-            facing = -1.0 if side == "l" else 1.0  # the face toward the track
             if lit:
-                normals.append(facing * tr.centre.normal[idx[qi]])
+                shades.append(self._wall_shade[side][idx[qi]])
             stand = (self.stand_l if side == "l" else self.stand_r)[idx]
             q, dq, qi = self._walls("stand_" + side, stand, 0.0, 9.0)
             quads.append(q)
             depths.append(dq + 0.01)
             colours.append(np.full(len(dq), self._cidx["stand"]))
             if lit:
-                normals.append(facing * tr.centre.normal[idx[qi]])
+                shades.append(self._wall_shade[side][idx[qi]])
             q, dq, qi = self._walls("stand_" + side, stand, 9.0, 10.5)
             quads.append(q)
             depths.append(dq)
             colours.append(np.full(len(dq), self._cidx["stand_roof"]))
             if lit:
-                normals.append(facing * tr.centre.normal[idx[qi]])
+                shades.append(self._wall_shade[side][idx[qi]])
             k = self._k["post_" + side]
             pi = np.nonzero(self.post_at[idx] & (self._fw[k] > 1.0))[0]
             if len(pi):
@@ -437,14 +444,14 @@ class Renderer:
                 depths += [dg, dg - 0.001]
                 colours += [np.full(len(pi), self._cidx["post"]), np.full(len(pi), self._cidx["post_top"])]
                 if lit:  # posts show the camera their lit or shaded side
-                    normals += [np.tile(-self.f, (len(pi), 1))] * 2
+                    shades += [np.full(len(pi), self._shade(-self.f))] * 2
         if look.cars:
             q, dq, cq, nq = self._cars(state)
             quads.append(q)
             depths.append(dq)
             colours.append(cq)
             if lit:
-                normals.append(nq)
+                shades.append(self._shade(nq))
         q_all = np.concatenate(quads)
         d_all = np.concatenate(depths)
         c_all = np.concatenate(colours).astype(int)
@@ -460,7 +467,7 @@ class Renderer:
         )
         q_all, d_all, c_all = q_all[keep].astype(np.int32), d_all[keep], c_all[keep]
         if lit:  # each face lit by the sun or in its shade
-            shade = 1.0 + 0.5 * look.sun_strength * (np.concatenate(normals)[keep] @ self._sun)
+            shade = np.concatenate(shades)[keep]
             palette = np.clip(self._palette_arr[c_all] * shade[:, None], 0, 255).astype(int).tolist()
             c_all = np.arange(len(c_all))
         else:
@@ -482,11 +489,11 @@ class Renderer:
         f, r, e = self.f * k, self.r * k, self.eye * k
         mx = cv2.addWeighted(fw, float(f[0]), rt, float(r[0]), float(e[0]))
         mz = cv2.addWeighted(fw, float(f[1]), rt, float(r[1]), float(e[1]))
-        if self._grain_wrap:  # remap's fixed-point coordinates are int16: keep them small
-            size = float(self._grain_tex.shape[0])
-            np.mod(mx, size, out=mx)
-            np.mod(mz, size, out=mz)
-        n = cv2.remap(self._grain_tex, mx, mz, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        # Into one period (the texture carries a wrapped extra row and column for the interpolation):
+        # remap's border handling of far-out coordinates costs twice the modulo.
+        np.mod(mx, _GRAIN_TEXELS, out=mx)
+        np.mod(mz, _GRAIN_TEXELS, out=mz)
+        n = cv2.remap(self._grain_tex, mx, mz, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         n *= fade128
         g8 = cv2.convertScaleAbs(n, alpha=1.0, beta=128.0)  # 128 = 1.0, as cv2.multiply's scale
         # Across (width × 3 channels): the gain is constant within a sample, so channels share it.
@@ -496,7 +503,7 @@ class Renderer:
 
     def _build_grain(self) -> None:
         """The grain texture (fine noise plus a periodic blur of it: mottling) and the sample grid."""
-        size = 256
+        size = int(_GRAIN_TEXELS)
         r = self._rng2
         fine = r.uniform(-1, 1, (size, size))
         freq = np.fft.fftfreq(size)
@@ -505,11 +512,9 @@ class Renderer:
         coarse = np.real(np.fft.ifft2(np.fft.fft2(r.uniform(-1, 1, (size, size))) * kern))
         coarse /= max(1e-9, coarse.std())
         tex = np.clip(0.35 * fine + 0.5 * coarse, -1.2, 1.2)
-        self._grain_tex = (self.look.ground_grain * tex).astype(np.float32)
-        reach = float(np.abs(self.track.centre.xy).max()) + self.cam.view_distance_m + 100.0
-        self._grain_wrap = reach / self.look.grain_m > 30000
+        self._grain_tex = np.pad(self.look.ground_grain * tex, ((0, 1), (0, 1)), mode="wrap").astype(np.float32)
         row0 = int(max(0, min(self.h, math.floor(self._horizon())))) + 1
-        step = max(2, self.w // 200)
+        step = max(3, self.w // 160)
         rows = np.arange(row0, self.h, step)
         cols = np.arange(0, self.w, step, dtype=float)
         depth = self._row_depth[rows][:, None]
