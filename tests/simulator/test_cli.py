@@ -97,7 +97,7 @@ def test_expert_lap_metrics_snapshot_and_udp(tmp_path):
         (["--track", "missing_track.csv"], "not found"),
         (["--driver", "joystick"], "--joystick"),
         (["--udp", "nohost"], "HOST:PORT"),
-        (["--screen-size", "big"], "WxH"),
+        (["--screen-size", "big"], "WIDTHxHEIGHT"),
         (["--packet-format", "1999", "--udp", "127.0.0.1:9"], "1999"),
     ],
 )
