@@ -54,6 +54,7 @@ def deployment_acl(
       telemetry and the servers' liveliness, declares only ``alive/controller/<car>``;
     * ``server-<name>`` receives every car's frames, publishes predictions, answers predict queries,
       declares only ``alive/server/<name>``: only servers can make a controller believe in a server;
+      it sees the other servers' tokens (they split the cars between them: docs/scale-out.md);
     * observers (CNs given as they are) receive everything and may query predictions, publish nothing.
     """
     rules: list[dict[str, Any]] = [_rule("declarations-out", "egress", _DECLARATIONS, [f"{keys.ROOT}/**"])]
@@ -108,6 +109,7 @@ def deployment_acl(
     for name in servers:
         sid = subject(f"server-{name}", server_cn(name))
         frames, preds, predict = keys.all_cars(keys.FRAME), keys.all_cars(keys.PREDICTION), keys.predict_query("*")
+        servers_alive = keys.alive_pattern("server")
         policy(
             sid,
             [
@@ -117,6 +119,11 @@ def deployment_acl(
                 _rule(f"{sid}-queryable", "ingress", ["declare_queryable", "reply"], [predict]),
                 _rule(f"{sid}-queries", "egress", ["query"], [predict]),
                 _rule(f"{sid}-alive", "ingress", ["liveliness_token"], [keys.alive("server", name)]),
+                # sharding (docs/scale-out.md): each server watches the others' tokens to split the cars
+                _rule(
+                    f"{sid}-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [servers_alive]
+                ),
+                _rule(f"{sid}-servers", "egress", ["liveliness_token", "reply"], [servers_alive]),
             ],
         )
     for i, cn in enumerate(observers):

@@ -217,3 +217,61 @@ def test_two_servers_split_four_cars_and_the_survivor_takes_over_a_killed_ones(f
     assert max(resume_ms.values()) < 5000
     sub.undeclare()
     assert np.isfinite(list(resume_ms.values())).all()
+
+
+def test_behind_the_deployment_acl_servers_see_each_other_and_no_impostor(tmp_path):
+    """Sharding needs each server to see the others' tokens through the router's access control."""
+    zenoh = pytest.importorskip("zenoh")
+    pytest.importorskip("cryptography")
+    from launcher.certs import ensure_ca, issue
+    from launcher.router import deployment_acl
+    from protocol import keys
+    from protocol.zenoh_config import ZenohSettings, ZenohTls
+    from tests.net_helpers import free_port, wait_for
+
+    ensure_ca(tmp_path)
+    for cn in ("router", "server-sa", "server-sb", "controller-A"):
+        issue(tmp_path, cn)
+
+    def tls(cn: str) -> ZenohTls:
+        return ZenohTls(ca=tmp_path / "ca.pem", cert=tmp_path / f"{cn}.pem", key=tmp_path / f"{cn}.key", mtls=True)
+
+    ep = f"tls/127.0.0.1:{free_port()}"
+    acl = deployment_acl(["A"], ["sa", "sb"])
+    router = zenoh.open(
+        zenoh.Config.from_json5(
+            ZenohSettings(mode="router", listen=[ep], tls=tls("router"), access_control=acl).to_json5()
+        )
+    )
+    sessions = {
+        cn: zenoh.open(
+            zenoh.Config.from_json5(
+                ZenohSettings(mode="client", connect=[ep], tls=tls(cn), connect_timeout_ms=3000).to_json5()
+            )
+        )
+        for cn in ("server-sa", "server-sb", "controller-A")
+    }
+    try:
+        seen: list[str] = []
+        sub = (
+            sessions["server-sa"]
+            .liveliness()
+            .declare_subscriber(keys.alive_pattern("server"), lambda s: seen.append(str(s.key_expr)), history=True)
+        )
+        fake = sessions["controller-A"].liveliness().declare_token(keys.alive("server", "evil"))
+        sb = sessions["server-sb"].liveliness().declare_token(keys.alive("server", "sb"))
+        assert wait_for(lambda: keys.alive("server", "sb") in seen, 10), seen
+        got = [
+            str(r.ok.key_expr)
+            for r in sessions["server-sa"].liveliness().get(keys.alive_pattern("server"), timeout=2)
+            if r.ok
+        ]
+        assert got == [keys.alive("server", "sb")]  # the synchronous read a joining server does, too
+        time.sleep(0.3)
+        assert set(seen) == {keys.alive("server", "sb")}  # not the controller's fake server
+        for ent in (sub, fake, sb):
+            ent.undeclare()
+    finally:
+        for s in sessions.values():
+            s.close()
+        router.close()
