@@ -2,7 +2,8 @@
 
 Per frame, as the paper: its session time (FrameMeta.session_time when the agent stamped it, else an
 offline robust clock fit of the recorded (receive time, session time) pairs — protocol.clock's
-regression, shifted onto the least-delayed samples); the ego pose at that time from a cubic spline
+regression, shifted onto the least-delayed samples, minus the recording's display delay: see
+``display_delay_s``); the ego pose at that time from a cubic spline
 of positions and a rotation spline of orientations over session time; the poses over the next
 ``horizon_s`` seconds (by time, not packet count) at K uniform times, expressed in the ego frame at
 the frame's time (x forward, y left: built from the forward and right vectors, left = −right, so
@@ -172,6 +173,27 @@ def _resize(img: np.ndarray, h: int, w: int) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
+def display_delay_s(metadata: dict[str, str], path: Path | str = "recording") -> float:
+    """The recording's display delay (``display_delay_ms`` metadata, written by ``deepracing record``
+    and ``agent --record``; 0 where absent) in seconds.
+
+    The agent subtracts it from every frame time it estimates from the clock sync, so a stamped
+    frame is used as stamped. Frames that carry no session time (grabbed before the clock sync
+    converged) get theirs from the labeller's clock fit, which is the grab's session time: the
+    labeller subtracts the delay from those. Frames from ``sim:`` carry the simulator's exact time
+    and are never shifted."""
+    raw = metadata.get("display_delay_ms")
+    if raw in (None, "", "None"):
+        return 0.0
+    try:
+        value = float(raw)
+    except ValueError:
+        raise UsageError(f"{path}: display_delay_ms metadata {raw!r} is not a number") from None
+    if not 0.0 <= value <= 500.0:
+        raise UsageError(f"{path}: display_delay_ms metadata {value} is outside 0..500 ms")
+    return value / 1e3
+
+
 def label_recording(
     path: Path, horizon_s: float, num_points: int, image_size: tuple[int, int], max_slip_deg: float = 20.0
 ) -> dict:
@@ -192,6 +214,7 @@ def label_recording(
         images.append((meta, data))
     if not images:
         raise UsageError(f"{path}: no frames")
+    delay_s = display_delay_s(rec.metadata, path)
     capture_ns = np.array([x[0] for x in metas], dtype=np.int64)
     stamped = np.array([x[1] for x in metas], dtype=np.float64)
     fids = np.array([x[2] for x in metas], dtype=np.int64)
@@ -205,7 +228,10 @@ def label_recording(
         if len(inside) == 0:
             continue
         ref, a, b = clock_fit(seg)
-        ft = np.where(np.isfinite(stamped[inside]), stamped[inside], a + b * (capture_ns[inside] - ref) / 1e9)
+        # a stamped frame's time is already shifted by the agent; a fitted one is the grab's session
+        # time, so the display delay is subtracted here (once, in either case)
+        fitted = a + b * (capture_ns[inside] - ref) / 1e9 - delay_s
+        ft = np.where(np.isfinite(stamped[inside]), stamped[inside], fitted)
         ok = (ft >= seg.t[0]) & (ft <= seg.t[-1] - horizon_s)
         sel, ft = inside[ok], ft[ok]
         if len(sel) == 0:
