@@ -2,7 +2,7 @@
 
 Threads: the capture loop (the caller's, usually the main thread); the UDP receiver; the
 telemetry pipeline; the recording writer; the deadman; Zenoh's own. Every frame is stamped with
-``time.monotonic_ns()`` at grab, carries the clock sync's estimate of the game session time,
+``protocol.clock_now.now_ns()`` at grab, carries the clock sync's estimate of the game session time,
 enters the ring buffer, is published (DROP, express) and recorded.
 """
 
@@ -21,6 +21,7 @@ from capture_agent.ring import FrameRing
 from capture_agent.sched import helper_threads
 from capture_agent.stats import LatencyStats
 from protocol.clock import ClockSync
+from protocol.clock_now import now_ns
 from protocol.frame_codec import FramePacker
 from protocol.messages import Command, FrameMeta
 
@@ -133,6 +134,8 @@ class Agent:
                         cv2.setNumThreads(s.resize_threads)
 
                     processor = FrameProcessor(s.size, s.roi_box, s.resize)
+                    if not s.allow_aspect_mismatch:
+                        processor.on_uncropped_size = self._warn_squeezed
                     self.source = open_source(
                         s.frame_source, processor, s.rate_hz, loop=s.loop, screen_backend=s.screen_backend
                     )
@@ -141,6 +144,21 @@ class Agent:
             raise
         self._started = True
         return self
+
+    def _warn_squeezed(self, width: int, height: int) -> None:
+        """Without a ROI the whole source is resized to the model input: warn (once per source size)
+        when that squeezes its aspect by more than calibrate's tolerance. A warning, not an error:
+        a test or demo source may be any size; a game frame wants a ROI."""
+        from capture_agent.calibrate import ASPECT_TOLERANCE, aspect_error
+
+        mw, mh = self.settings.size
+        err = aspect_error(width, height, mw, mh)
+        if abs(err) > ASPECT_TOLERANCE:
+            self.log(
+                f"warning: no --roi: the {width}x{height} source (aspect {width / height:.2f}) is squeezed into the "
+                f"model input {mw}x{mh} ({mw / mh:.2f}, {err:+.0%}), a view the model was not trained on; take the "
+                "crop from `deepracing calibrate` and pass it as --roi (--allow-aspect-mismatch silences this)"
+            )
 
     def _on_command(self, cmd: Command, t: int) -> None:
         if cmd.car_id != self.settings.car:
@@ -183,7 +201,7 @@ class Agent:
             payload = f.image
         # packed without a FrameMeta: validating one here cost p50 30 / p99 110 µs of capture → publish
         self.publisher.frame_payload(self._packer(f.image).pack(frame_id, t_cap, session_time, payload))
-        self.capture_to_publish.add(time.monotonic_ns() - t_cap)
+        self.capture_to_publish.add(now_ns() - t_cap)
         if self.recorder is not None:
             h, w = f.image.shape[:2]
             meta = FrameMeta(

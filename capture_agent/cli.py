@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from protocol.clock_now import now_ns
 from protocol.errors import UsageError
 
 
@@ -244,7 +245,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
         while True:
             t_first = None
-            start = time.monotonic_ns()
+            start = now_ns()
             bar = tqdm(total=total, unit="msg", desc=f"replay {Path(args.file).name}", disable=args.quiet)
             for kind, t, value in rec.events(tuple(kinds)):
                 if stopped["flag"]:
@@ -253,10 +254,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     t_first = t
                 if speed > 0:
                     due = start + int((t - t_first) / speed)
-                    left = due - time.monotonic_ns()
+                    left = due - now_ns()
                     if left > 0:
                         time.sleep(left / 1e9)
-                now = time.monotonic_ns()
+                now = now_ns()
                 if kind == "frame":
                     meta, data = value
                     meta = meta.model_copy(

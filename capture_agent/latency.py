@@ -20,6 +20,7 @@ import numpy as np
 
 from capture_agent.joystick.base import JoystickBackend
 from protocol.clock import ClockReport, ClockSync
+from protocol.clock_now import now_ns
 
 
 @dataclass
@@ -87,7 +88,7 @@ class DelayedBackend(JoystickBackend):
 
     def apply(self, steer: float, throttle: float, brake: float, new_step: bool = True) -> None:
         with self._cv:
-            self._queue.append((time.monotonic_ns() + self.delay_ns, steer, throttle, brake, new_step))
+            self._queue.append((now_ns() + self.delay_ns, steer, throttle, brake, new_step))
             self._cv.notify()
 
     def _run(self) -> None:
@@ -98,7 +99,7 @@ class DelayedBackend(JoystickBackend):
                 if self._stop:
                     return
                 due, *args = self._queue[0]
-            left = due - time.monotonic_ns()
+            left = due - now_ns()
             if left > 0:
                 time.sleep(left / 1e9)
                 continue
@@ -156,15 +157,15 @@ def ramp_test(
     for k in range(repeats):
         direction = 1 if k % 2 == 0 else -1
         _hold(backend, 0.0, settle_s, period_s)
-        t0 = time.monotonic_ns()
+        t0 = now_ns()
         while True:
-            now = time.monotonic_ns()
+            now = now_ns()
             v = rate_per_s * (now - t0) / 1e9
             if v >= amplitude:
                 break
             backend.apply(direction * v, 0.0, 0.0)
             time.sleep(period_s)
-        end = time.monotonic_ns()
+        end = now_ns()
         _hold(backend, direction * amplitude, 0.25, period_s)
         plan.append((t0, direction, end))
         if progress is not None:

@@ -13,6 +13,7 @@ import threading
 from collections.abc import Callable
 
 from protocol import keys
+from protocol.clock_now import now_ns
 from protocol.messages import Command, Telemetry
 from protocol.zenoh_config import ZenohSettings
 
@@ -75,10 +76,9 @@ class AgentPublisher:
         self, callback: Callable[[Command, int], None], on_error: Callable[[str], None] | None = None
     ) -> None:
         """Call ``callback(command, receive_time_ns)`` for each Command on keys.command(car)."""
-        import time
 
         def _handle(sample) -> None:
-            t = time.monotonic_ns()
+            t = now_ns()
             try:
                 cmd = Command.from_bytes(sample.payload.to_bytes())
             except ValueError as exc:

@@ -20,6 +20,7 @@ levels (plain bilinear: 8–12) — benchmarks/bench_agent.py measures both in t
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -146,6 +147,9 @@ class FrameProcessor:
         self.dst_size, self.roi, self.method = dst_size, roi, method
         self._resizer: AreaResizer | None = None
         self._src: tuple[int, int] | None = None
+        # called with (width, height) of each new source size when there is no ROI (the agent warns
+        # about a squeezed aspect); off the per-frame path: only when the size changes
+        self.on_uncropped_size: Callable[[int, int], None] | None = None
 
     def crop(self, image: np.ndarray) -> np.ndarray:
         if self.roi is None:
@@ -160,6 +164,8 @@ class FrameProcessor:
         if self._resizer is None or size != self._src:
             self._resizer = AreaResizer(size, self.dst_size, self.method)
             self._src = size
+            if self.roi is None and self.on_uncropped_size is not None:
+                self.on_uncropped_size(*size)
         if bgr or img.shape[2] == 4:
             import cv2
 

@@ -24,6 +24,7 @@ import time
 from pydantic import BaseModel, ConfigDict, Field
 
 from capture_agent.joystick.base import Calibration, JoystickBackend
+from protocol.clock_now import now_ns
 from protocol.messages import Command
 
 
@@ -86,7 +87,7 @@ class CommandApplier:
 
     def command(self, cmd: Command, receive_time_ns: int | None = None) -> None:
         """Apply one command now and re-arm the deadman."""
-        t = time.monotonic_ns() if receive_time_ns is None else receive_time_ns
+        t = now_ns() if receive_time_ns is None else receive_time_ns
         out = self.calibration.apply(cmd.steer, cmd.throttle, cmd.brake)
         with self._lock:
             if self._closed:  # the safe output was the last write; nothing may follow it
@@ -129,13 +130,13 @@ class CommandApplier:
                     if self.tripped and not self._stop:
                         self._apply_safe(new_step=False)
                     continue
-                left = self.last_command_ns + timeout_ns - time.monotonic_ns()
+                left = self.last_command_ns + timeout_ns - now_ns()
                 if left > 0:
                     self._wake.wait(timeout=left / 1e9)
                     continue
                 self.tripped = True  # before the write: if it fails, the retry path re-applies
                 self.trips += 1
-                self.last_trip_ns = time.monotonic_ns()
+                self.last_trip_ns = now_ns()
                 self._apply_safe(new_step=False)
 
     def close(self) -> None:

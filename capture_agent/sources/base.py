@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from capture_agent.resize import FrameProcessor
+from protocol.clock_now import now_ns
 
 
 @dataclass(slots=True)
@@ -44,15 +45,15 @@ class FrameSource(ABC):
 
     def _wait_due(self, timeout_s: float) -> bool:
         """Sleep until the next frame is due; False if ``timeout_s`` passes first."""
-        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
-        while not self._due(time.monotonic_ns()):
-            if time.monotonic_ns() >= deadline:
+        deadline = now_ns() + int(timeout_s * 1e9)
+        while not self._due(now_ns()):
+            if now_ns() >= deadline:
                 return False
             self._sleep_until(min(deadline, self._next_due))
         return True
 
     def _sleep_until(self, deadline_ns: int) -> None:
-        left = deadline_ns - time.monotonic_ns()
+        left = deadline_ns - now_ns()
         if left > 0:
             time.sleep(left / 1e9)
 

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import numpy as np
 
 from capture_agent.resize import FrameProcessor
 from capture_agent.sources.base import CapturedFrame, FrameSource
+from protocol.clock_now import now_ns
 from protocol.errors import UsageError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
@@ -54,7 +54,7 @@ class VideoSource(FrameSource):
         if not ok:
             self.eof = True
             return None
-        t = time.monotonic_ns()
+        t = now_ns()
         self._index += 1
         return CapturedFrame(self.processor(bgr, out, bgr=True), t, self._index)
 
@@ -89,7 +89,7 @@ class ImageFolderSource(FrameSource):
                 return None
             self._index = 0
         path = self.files[self._index]
-        t = time.monotonic_ns()
+        t = now_ns()
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         self._index += 1
         if bgr is None:

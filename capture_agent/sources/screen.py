@@ -7,12 +7,12 @@ rectangle on Windows (user32); elsewhere give the monitor and an ROI instead.
 from __future__ import annotations
 
 import sys
-import time
 
 import numpy as np
 
 from capture_agent.resize import FrameProcessor
 from capture_agent.sources.base import CapturedFrame, FrameSource
+from protocol.clock_now import now_ns
 from protocol.errors import UsageError
 
 
@@ -92,15 +92,15 @@ class ScreenSource(FrameSource):
         self._index = 0
 
     def read(self, timeout_s: float = 1.0, out: np.ndarray | None = None) -> CapturedFrame | None:
-        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        deadline = now_ns() + int(timeout_s * 1e9)
         while True:
-            now = time.monotonic_ns()
+            now = now_ns()
             if self._due(now):
                 break
             if now >= deadline:
                 return None
             self._sleep_until(min(deadline, self._next_due))
-        t = time.monotonic_ns()
+        t = now_ns()
         if self._dxcam is not None:
             img = self._dxcam.grab()
             if img is None:  # no new frame since the last grab

@@ -13,6 +13,7 @@ import numpy as np
 
 from capture_agent.resize import FrameProcessor
 from capture_agent.sources.base import CapturedFrame, FrameSource
+from protocol.clock_now import now_ns
 
 REATTACH_AFTER_S = 1.0
 
@@ -82,7 +83,7 @@ class SimScreenSource(FrameSource):
         while True:
             counter = buf.frame_counter
             if counter != self._last_counter:
-                now = time.monotonic_ns()
+                now = now_ns()
                 if self._due(now):
                     frame = self._grab(now, out)
                     if frame is not None:

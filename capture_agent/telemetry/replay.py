@@ -14,12 +14,14 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
+from protocol.clock_now import now_ns
+
 SPIN_NS = 1_000_000
 
 
 def _wait_until(deadline_ns: int) -> None:
     while True:
-        left = deadline_ns - time.monotonic_ns()
+        left = deadline_ns - now_ns()
         if left <= 0:
             return
         if left > SPIN_NS:
@@ -69,14 +71,14 @@ def paced(
     datagrams: Iterable[tuple[float, bytes]], speed: float = 1.0, stop: threading.Event | None = None
 ) -> Iterator[tuple[int, bytes]]:
     """Yield (due monotonic ns, payload) at the capture's pace (``speed`` × real time; 0 = no waiting)."""
-    start = time.monotonic_ns()
+    start = now_ns()
     t0 = None
     for ts, payload in datagrams:
         if stop is not None and stop.is_set():
             return
         if t0 is None:
             t0 = ts
-        due = start + int((ts - t0) / speed * 1e9) if speed > 0 else time.monotonic_ns()
+        due = start + int((ts - t0) / speed * 1e9) if speed > 0 else now_ns()
         if speed > 0:
             _wait_until(due)
         yield due, payload
@@ -122,7 +124,7 @@ def send_capture(
     try:
         for due, payload in paced(datagrams, speed, stop):
             sock.sendto(payload, (host, port))
-            now = time.monotonic_ns()
+            now = now_ns()
             sent.append(now)
             late.append(now - due)
     finally:
@@ -153,7 +155,7 @@ class CaptureFeeder:
         try:
             while not self._stop.is_set():
                 for _due, payload in paced(self.datagrams, self.speed, self._stop):
-                    self.sink(time.monotonic_ns(), payload)
+                    self.sink(now_ns(), payload)
                     self.fed += 1
                 if not self.loop:
                     return

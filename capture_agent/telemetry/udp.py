@@ -1,7 +1,7 @@
 """The UDP listener: its own thread, a large kernel buffer, one preallocated receive buffer.
 
 It does as little as possible per datagram — receive into the buffer, stamp it on the
-``time.monotonic_ns()`` clock, copy the bytes out, hand them on — so that decoding, publishing
+``protocol.clock_now.now_ns()`` clock, copy the bytes out, hand them on — so that decoding, publishing
 and recording (the pipeline thread) can never make the socket overflow.
 
 The stamp: on a busy machine the receiving thread may wake up milliseconds after the datagram
@@ -9,7 +9,7 @@ arrived (measured here: p90 ≈ 3.8 ms with two cores under load), which would s
 as clock-sync residuals. On Linux the kernel stamps each datagram on arrival (SO_TIMESTAMPNS,
 CLOCK_REALTIME); the listener converts that to the monotonic clock with the offset between the
 two clocks read at receipt. Elsewhere (or with ``kernel_timestamps=False``) the stamp is
-``time.monotonic_ns()`` right after ``recvfrom_into`` returns.
+``now_ns()`` right after ``recvfrom_into`` returns.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+
+from protocol.clock_now import now_ns
 
 Sink = Callable[[int, bytes], None]
 MAX_DATAGRAM = 65535
@@ -100,7 +102,7 @@ class UdpListener:
         view = memoryview(buf)
         recv = self.sock.recvfrom_into
         sink = self.sink
-        now = time.monotonic_ns
+        now = now_ns
         while not self._stop.is_set():
             try:
                 n, _ = recv(buf)
@@ -121,7 +123,7 @@ class UdpListener:
         recv = self.sock.recvmsg_into
         bufs = [buf]
         sink = self.sink
-        mono, real = time.monotonic_ns, time.time_ns
+        mono, real = now_ns, time.time_ns
         unpack = _TIMESPEC.unpack_from
         level = socket.SOL_SOCKET
         while not self._stop.is_set():

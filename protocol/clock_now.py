@@ -1,0 +1,53 @@
+"""The one clock that stamps frames, datagrams and commands on the game path: ``now_ns()``.
+
+Why not plain ``time.monotonic_ns()``: on Windows before Python 3.13 it is GetTickCount64, which
+moves in 15.6 ms steps (CPython gh-88494; 3.13 moved it to QueryPerformanceCounter). Every frame
+and datagram stamped with it would be up to a tick off, and the clock sync, the ramp test and the
+labels with them. ``time.perf_counter_ns()`` is QueryPerformanceCounter there (sub-µs, one
+system-wide counter, so every process reads the same one).
+
+Why anchored to ``time.monotonic_ns()`` and not to ``time.time_ns()``: every stamp on the wire is
+read against the monotonic clock of the same host by other processes (the controller's
+``protocol.clock_offset`` treats a same-host offset under 20 ms as one shared clock, the
+simulator's shared memory, the benchmarks' frame ages) and the wall clock can be stepped by NTP.
+So on Windows < 3.13 the counter is offset once, at import, onto the monotonic clock's epoch (at a
+tick edge, so within a few µs instead of 15.6 ms); everywhere else ``now_ns`` *is*
+``time.monotonic_ns`` (already fine-grained: CLOCK_MONOTONIC on Linux, QPC on Windows ≥ 3.13).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+
+# Windows before 3.13: time.monotonic() is GetTickCount64 (15.6 ms steps)
+COARSE_MONOTONIC = sys.platform == "win32" and sys.version_info < (3, 13)
+
+
+class AnchoredClock:
+    """``perf_counter_ns`` shifted once onto ``reference``'s epoch, taken at one of its tick edges."""
+
+    def __init__(self, reference: Callable[[], int] = time.monotonic_ns, max_wait_s: float = 0.05):
+        fine = time.perf_counter_ns
+        start = reference()
+        end = fine() + int(max_wait_s * 1e9)
+        ref = start
+        # wait for the reference to tick (≤ one tick, bounded): right after an edge the two agree
+        while ref == start and fine() < end:
+            ref = reference()
+        self.offset_ns = ref - fine()
+
+    def now_ns(self) -> int:
+        return time.perf_counter_ns() + self.offset_ns
+
+
+if COARSE_MONOTONIC:  # pragma: no cover - Windows with Python < 3.13 only
+    now_ns: Callable[[], int] = AnchoredClock().now_ns
+else:
+    now_ns = time.monotonic_ns
+
+
+def clock_name() -> str:
+    """What ``now_ns`` reads (for reports)."""
+    return "perf_counter anchored to monotonic" if COARSE_MONOTONIC else "monotonic"
