@@ -111,7 +111,11 @@ def fleet(tmp_path):
         ckpt = tmp_path / f"{name}.pt"
         save_checkpoint(ckpt, small_model("bezier", model_id=f"from-{name}"))
         procs[name] = _start_server(name, ckpt, port)
-    yield router, procs
+
+    def restart(name: str) -> None:
+        procs[name] = _start_server(name, tmp_path / f"{name}.pt", port)
+
+    yield router, procs, restart
     for p in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
@@ -136,7 +140,7 @@ def test_two_servers_split_four_cars_and_the_survivor_takes_over_a_killed_ones(f
     from protocol.messages import FrameMeta, Prediction
     from tests.inference_server.serving_helpers import frame_bytes
 
-    router, procs = fleet
+    router, procs, restart = fleet
     expect = assign(CARS, SERVERS)
     assert sorted(expect.values()) == ["sa", "sa", "sb", "sb"]  # computed here; the servers must agree
     deadline = time.monotonic() + 240  # two model loads on a loaded 2-core box
@@ -215,8 +219,28 @@ def test_two_servers_split_four_cars_and_the_survivor_takes_over_a_killed_ones(f
     assert all(n > 0 for n in kept.values())  # the survivor kept its own cars
     # the bound holds on a loaded box: lease 1 s + a window of 5 frames + scheduling; the target is 1 s
     assert max(resume_ms.values()) < 5000
-    sub.undeclare()
     assert np.isfinite(list(resume_ms.values())).all()
+
+    # sa comes back: it takes car0 and car1 again, and sb lets go of them
+    restart(victim)
+    deadline = time.monotonic() + 240
+    while victim not in _alive(router):
+        assert procs[victim].poll() is None, procs[victim].stdout.read()
+        assert time.monotonic() < deadline, "restarted server not ready"
+        publish_until(lambda: False, 0.3)  # the survivor keeps driving every car meanwhile
+    t_join = time.monotonic_ns()
+    assert publish_until(lambda: all(count(car, victim, t_join) >= 5 for car in moved), 30), got
+    with lock:
+        back = {car: min(t for t, s in got[car] if s == victim and t >= t_join) for car in moved}
+        last_survivor = {car: max(t for t, s in got[car] if s == survivor) for car in moved}
+    publish_until(lambda: False, 0.5)
+    with lock:
+        still = {car: sum(1 for t, s in got[car] if s == survivor and t > last_survivor[car]) for car in moved}
+    handover_ms = {car: (back[car] - last_survivor[car]) / 1e6 for car in moved}
+    print(f"sharding: {victim} back; it serves {moved} again: gap from {survivor}'s last to its first {handover_ms} ms")
+    assert still == dict.fromkeys(moved, 0)  # sb stopped serving them (nothing from sb since, in 0.5 s more)
+    assert all(count(car, survivor, t_join) > 0 for car in CARS if expect[car] == survivor)
+    sub.undeclare()
 
 
 def test_behind_the_deployment_acl_servers_see_each_other_and_no_impostor(tmp_path):
