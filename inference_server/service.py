@@ -138,7 +138,8 @@ class InferenceService:
             return f"server {self.settings.name}: {self.phase}"
         shard = ""
         if self.node is not None and self.node.shard.mode == "auto":
-            shard = f" (sharded over {len(self.node.shard.live())} live server(s))"
+            n = len(self.node.shard.live())
+            shard = f" (sharded over {n} live server(s); {self.node.not_owned} frame(s) of others' cars skipped)"
         return (
             f"server {self.settings.name}: {len(self.pipeline.sessions)} car(s){shard}, {r['rate_hz']:.1f} pred/s, "
             f"p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (capture→publish), dropped {int(drops)}, "

@@ -99,6 +99,8 @@ class ZenohNode:
         import zenoh
 
         name = _server_name(sample.key_expr)
+        if name == self.shard.name:
+            return  # this server's own token
         if sample.kind == zenoh.SampleKind.PUT:
             self.shard.server_up(name)
             log.info("server %s alive: %d live, cars re-hashed", name, len(self.shard.live()))
