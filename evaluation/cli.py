@@ -46,6 +46,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated session (default 0)")
     p.add_argument(
+        "--looks", choices=["plain", "varied"], default="plain",
+        help="the renderer's look: plain (the built-in one, default) or varied (palette, textures, lighting, cars)",
+    )  # fmt: skip
+    p.add_argument(
+        "--look-seed", type=int, default=None, help="seed of the varied look (default: each run's simulator seed)"
+    )
+    p.add_argument(
         "--threads", type=nonneg_int, default=1, help="torch threads (1: a batch-1 model gains little from more, and a "
         "busy machine makes multi-threaded ops stall)"
     )  # fmt: skip
@@ -74,7 +81,7 @@ def _closedloop(args) -> int:
         checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, gamma_s=args.gamma, speed_scale=args.speed_scale, out=args.out, seed=args.seed,
         min_lookahead_m=args.min_lookahead, speed_law=args.speed_law, threads=args.threads,
-        progress=not args.no_progress,
+        looks=args.looks, look_seed=args.look_seed, progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))

@@ -40,6 +40,8 @@ class ClosedLoopConfig(BaseModel):
     crash_m: float = 8.0
     out: Path = Path("runs/eval-closedloop")
     seed: int = 0
+    looks: Literal["plain", "varied"] = Field(default="plain", description="the renderer's look (simulator.looks)")
+    look_seed: int | None = Field(default=None, description="seed of a varied look (default: the run's seed)")
     threads: int = Field(default=1, ge=0, description="torch intra-op threads (0 = torch's default)")
     progress: bool = True
 
@@ -96,13 +98,15 @@ def context_batch(window: list[np.ndarray], context_length: int):
 def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     import torch
 
+    from simulator.looks import session_look
     from simulator.metrics import ClosedLoopMetrics
     from simulator.track import load_track
     from simulator.world import SimConfig, Simulator
 
     md = model.metadata
     track = load_track(cfg.track)
-    sim = Simulator(SimConfig(track=cfg.track, frame_rate=cfg.sim_rate), seed=cfg.seed + run, track=track)
+    look = session_look(cfg.looks, cfg.seed + run if cfg.look_seed is None else cfg.look_seed)
+    sim = Simulator(SimConfig(track=cfg.track, frame_rate=cfg.sim_rate, look=look), seed=cfg.seed + run, track=track)
     st = sim.reset()
     frame_rate = cfg.frame_rate or float(md.extra.get("frame_rate_hz", 30.0))
     k = max(1, round(cfg.sim_rate / frame_rate))

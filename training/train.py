@@ -358,6 +358,7 @@ def train(cfg: TrainConfig) -> dict:
         "dataset": str(ds.manifest.get("name", ds.root.name)),
         "data": " ".join(str(d) for d in cfg.data),
         "tracks": ",".join(sorted({str(m.get("track", "?")) for m in ds.manifest.get("recording_metadata", [])})),
+        "looks": ",".join(sorted({str(m.get("looks", "plain")) for m in ds.manifest.get("recording_metadata", [])})),
         "train_windows": len(train_ends),
         "seed": cfg.seed,
         **({"command": cfg.command} if cfg.command else {}),

@@ -184,3 +184,21 @@ def test_closedloop_of_a_straight_ahead_driver_matches_its_trace(tmp_path):
     assert s["mean_raceline_distance_m"] == pytest.approx(rl.mean(), abs=0.05 + 0.05 * rl.mean())
     assert json.loads((tmp_path / "cl" / "report.json").read_text())["summary"] == s
     assert (tmp_path / "cl" / "closedloop.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_closedloop_drives_in_the_look_it_is_given(tmp_path):
+    """A model that reads the pixels drives otherwise in another look, and the same look twice alike."""
+    torch.manual_seed(0)
+    ckpt = tmp_path / "random.pt"
+    md = default_metadata("bezier_no3d", hidden_size=16, extra={"output_scale": SCALE})
+    save_checkpoint(ckpt, build_model(md).eval())
+
+    def trace(**looks) -> np.ndarray:
+        cfg = ClosedLoopConfig(checkpoint=ckpt, max_seconds=1.5, out=tmp_path / "cl", progress=False, **looks)
+        report = evaluate_closedloop(cfg)
+        assert json.loads((tmp_path / "cl" / "report.json").read_text())["config"]["looks"] == cfg.looks
+        return np.asarray(report["runs"][0]["trace"])[:, 4:]  # steer, throttle, brake
+
+    plain, varied = trace(), trace(looks="varied", look_seed=3)
+    assert plain.shape == varied.shape and np.abs(plain - varied).max() > 1e-4
+    np.testing.assert_array_equal(trace(looks="varied", look_seed=3), varied)

@@ -37,7 +37,7 @@ def test_pipeline_smoke(tmp_path):
     assert recipe["command"] == (
         f"deepracing train bezier_no3d --data {ds} --out {tr} --epochs 1 --train-limit 16 --batch-size 8 --no-progress"
     )
-    assert recipe["data"] == str(ds) and recipe["tracks"] == "builtin"
+    assert recipe["data"] == str(ds) and recipe["tracks"] == "builtin" and recipe["looks"] == "plain"
     r = run("evaluate-openloop", str(tr / "best.pt"), "--data", str(ds), "--out", str(ev), "--limit", "32",
             "--no-progress")  # fmt: skip
     assert r.returncode == 0, r.stderr
