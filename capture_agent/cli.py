@@ -336,6 +336,33 @@ def cmd_latency_ramp(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_latency_display(args: argparse.Namespace) -> int:
+    from capture_agent.latency import measure_display_delay
+    from protocol.recording import RecordingError
+
+    if not args.recording.is_file():
+        raise UsageError(f"recording {args.recording} does not exist")
+    try:
+        report = measure_display_delay(args.recording, max_delay_ms=args.max_delay_ms)
+    except RecordingError as exc:
+        raise UsageError(str(exc)) from None
+    out = report.as_dict()
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    if report.display_delay_ms is None:
+        print(json.dumps(out), file=sys.stderr)
+        raise UsageError(
+            f"no steering move with a frame change after it in {args.recording} ({report.telemetry_samples} "
+            f"telemetry samples, {report.frames} frames): record the wheel (--roi) while moving the steering"
+        )
+    print(f"  moves (ms): {' '.join(f'{m:.1f}' for m in report.moves)}")
+    print(
+        f"telemetry → screen {report.display_delay_ms:.1f} ms (median of {len(report.moves)}, spread "
+        f"{report.spread_ms:.1f} ms): suggested --display-delay-ms {report.suggested_flag_ms:g}"
+    )
+    return 0
+
+
 def cmd_latency_clock(args: argparse.Namespace) -> int:
     from capture_agent.latency import clock_report
 
@@ -401,7 +428,7 @@ def register(subparsers) -> None:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_replay)
 
-    lat = subparsers.add_parser("latency", help="joystick ramp test and clock-sync report")
+    lat = subparsers.add_parser("latency", help="joystick ramp test, display delay and clock-sync report")
     lsub = lat.add_subparsers(dest="latency_command", metavar="TEST")
     ramp = lsub.add_parser("ramp", help="the paper's joystick → telemetry ramp test")
     ramp.add_argument("--joystick", required=True, metavar="SPEC", help="sim:INSTANCE | vjoy[:ID] | vigem | uinput")
@@ -423,6 +450,17 @@ def register(subparsers) -> None:
     clock.add_argument("--capture-seconds", type=positive_float, help="send only the first seconds of the capture")
     clock.add_argument("--json", type=Path, help="write the report here")
     clock.set_defaults(func=cmd_latency_clock)
+
+    disp = lsub.add_parser(
+        "display",
+        help="display delay (telemetry → screen) from a recording of steering moves, car standing still",
+    )
+    disp.add_argument("recording", type=Path, help="MCAP from `deepracing record` (frames and telemetry)")
+    disp.add_argument(
+        "--max-delay-ms", type=positive_float, default=250.0, help="longest delay to look for (default 250)"
+    )
+    disp.add_argument("--json", type=Path, help="write the report here")
+    disp.set_defaults(func=cmd_latency_display)
 
     def _latency_help(args: argparse.Namespace) -> int:
         lat.print_help()

@@ -252,3 +252,99 @@ def clock_report(
         kernel_drops=drops,
     )
     return sync.report(), info
+
+
+# ---- display delay: telemetry → screen, from a recording ----
+
+
+@dataclass
+class DisplayDelayReport:
+    """What ``measure_display_delay`` found; ``display_delay_ms`` is the value for ``--display-delay-ms``."""
+
+    display_delay_ms: float | None  # median over the moves; None: no move seen on both sides
+    suggested_flag_ms: float | None  # the median rounded to 0.5 ms, at least 0: the --display-delay-ms to give
+    spread_ms: float | None  # max − min over the moves
+    moves: list[float] = field(default_factory=list)  # per move: first changed frame − first moved telemetry, ms
+    moves_without_frame: int = 0  # telemetry moves no frame followed within max_delay_ms
+    telemetry_samples: int = 0
+    frames: int = 0
+    recorded_display_delay_ms: float = 0.0  # what the recording's agent applied to its stamps (not used here)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def steer_moves(t_ns: np.ndarray, steer: np.ndarray, rest_s: float = 0.3, eps: float = 0.02) -> list[int]:
+    """Indices of the telemetry samples at which the steering starts to move after resting ≥ ``rest_s``."""
+    out, rest_since = [], 0
+    for i in range(1, len(steer)):
+        if abs(steer[i] - steer[i - 1]) <= eps:
+            continue
+        if t_ns[i - 1] - t_ns[rest_since] >= rest_s * 1e9:
+            out.append(i)
+        rest_since = i
+    return out
+
+
+def measure_display_delay(
+    path: str | Path,
+    max_delay_ms: float = 250.0,
+    pixel_step: int = 16,
+    min_pixels: int = 4,
+    rest_frames: int = 6,
+    lead_ms: float = 50.0,
+) -> DisplayDelayReport:
+    """Display delay from a recording of steering moves made with the car standing still.
+
+    Per move: the agent-clock receive time of the first telemetry in which the player's steering
+    left its resting value, and the capture time of the first later frame that differs from the
+    frames grabbed before it (≥ ``min_pixels`` pixels changed by ≥ ``pixel_step`` grey levels:
+    the steering wheel turned) — from each of the last ``rest_frames`` frames before it, so that
+    a view that flickers between a few images while at rest does not count. The difference is telemetry → screen → grab, which is what the
+    agent subtracts. Both times are on the agent's clock, so the frames' stamped session times,
+    and the ``--display-delay-ms`` they were recorded with, do not enter. Record with a ``--roi``
+    around the steering wheel where the HUD or scenery moves on its own.
+    """
+    from protocol.recording import decode_image, open_recording
+
+    rec = open_recording(path)
+    tel = sorted((t.receive_time_ns, t.steer) for t in rec.telemetry())
+    rep = DisplayDelayReport(None, None, None, telemetry_samples=len(tel))
+    rep.recorded_display_delay_ms = float(rec.metadata.get("display_delay_ms") or 0.0)
+    cap, grey = [], []
+    for meta, data in rec.encoded_frames():
+        img = decode_image(meta, data)
+        cap.append(meta.capture_time_ns)
+        grey.append(img.astype(np.int16).sum(axis=2) // 3 if img.ndim == 3 else img.astype(np.int16))
+    rep.frames = len(cap)
+    if len(tel) < 4 or len(cap) < 2:
+        return rep
+    t_ns = np.array([t[0] for t in tel], np.int64)
+    steer = np.array([t[1] for t in tel], np.float64)
+    cap_ns = np.array(cap, np.int64)
+    order = np.argsort(cap_ns, kind="stable")
+    cap_ns, grey = cap_ns[order], [grey[i] for i in order]
+    for i in steer_moves(t_ns, steer):
+        t_tel = int(t_ns[i])
+        # the last frame grabbed well before the move arrived (a screen may show a frame before its
+        # telemetry arrives: the simulator's does, by a few ms, so the delay may come out negative)
+        ref = int(np.searchsorted(cap_ns, t_tel - int(lead_ms * 1e6))) - 1
+        if ref < 0:
+            continue
+        found = None
+        refs = range(max(0, ref - rest_frames + 1), ref + 1)
+        for j in range(ref + 1, len(cap_ns)):
+            if cap_ns[j] - t_tel > max_delay_ms * 1e6:
+                break
+            if all(int((np.abs(grey[j] - grey[k]) >= pixel_step).sum()) >= min_pixels for k in refs):
+                found = j
+                break
+        if found is None:
+            rep.moves_without_frame += 1
+        else:
+            rep.moves.append(round((int(cap_ns[found]) - t_tel) / 1e6, 3))
+    if rep.moves:
+        rep.display_delay_ms = float(np.median(rep.moves))
+        rep.suggested_flag_ms = max(0.0, round(rep.display_delay_ms * 2) / 2)
+        rep.spread_ms = float(max(rep.moves) - min(rep.moves))
+    return rep

@@ -40,6 +40,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--joystick", metavar="INSTANCE", help="create the shared-memory joystick INSTANCE (driver joystick)"
     )
+    p.add_argument(
+        "--display-delay-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="show each screen frame this long after its telemetry, as a game's display does"
+        " (default 0; not with --lockstep)",
+    )
     p.add_argument("--snapshot", metavar="DIR", help="write driver's-view PNGs and a top-down map here at the end")
     p.add_argument("--seed", type=int, default=0, help="random seed of the session (default 0)")
     p.add_argument(
@@ -85,6 +93,8 @@ def main(args: argparse.Namespace) -> int:
 
     if args.look_seed is not None and args.looks == "plain":
         raise UsageError("--look-seed draws a varied look: add --looks varied")
+    if not 0.0 <= args.display_delay_ms <= 500.0:
+        raise UsageError(f"--display-delay-ms must be in 0..500, got {args.display_delay_ms:g}")
     look_seed = args.seed if args.look_seed is None else args.look_seed
     opts = RunOptions(
         look=session_look(args.looks, look_seed) if args.looks != "plain" else None,
@@ -99,6 +109,7 @@ def main(args: argparse.Namespace) -> int:
         packet_format=args.packet_format,
         screen=args.screen,
         screen_size=screen_size,
+        display_delay_ms=args.display_delay_ms,
         joystick=args.joystick,
         snapshot=args.snapshot,
         seed=args.seed,

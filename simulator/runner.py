@@ -53,6 +53,42 @@ class RunOptions:
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     frame_rate: float = 60.0
     look: LookConfig | None = None  # the driver's view (None: the plain look)
+    # the screen shows each frame this many ms after its telemetry was sent, as a game's display
+    # pipeline does: a known delay for `deepracing latency display`
+    display_delay_ms: float = 0.0
+
+
+class _DelayedScreen:
+    """Show each frame ``delay_s`` of wall time after the loop drew it (a writer thread), so the delay
+    stays what was asked when the loop runs late; frames keep their own simulation time."""
+
+    def __init__(self, screen, delay_s: float):
+        import queue
+        import threading
+
+        self.screen, self.delay_s = screen, delay_s
+        self._queue: queue.Queue = queue.Queue(maxsize=64)
+        self._thread = threading.Thread(target=self._run, name="delayed-screen", daemon=True)
+        self._thread.start()
+
+    def write(self, image: np.ndarray, t: float) -> None:
+        import queue
+
+        try:
+            self._queue.put_nowait((time.monotonic() + self.delay_s, image.copy(), t))
+        except queue.Full:  # the writer fell 64 frames behind: drop rather than stall the loop
+            pass
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            due, image, t = item
+            time.sleep(max(0.0, due - time.monotonic()))
+            self.screen.write(image, t)
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=2)
+        self.screen.close()
 
 
 @dataclass
@@ -110,6 +146,8 @@ def run(opts: RunOptions) -> RunResult:
     max_time = opts.max_time_s if opts.max_time_s is not None else 300.0 * opts.laps
     sw, sh = opts.screen_size
     screen = ScreenBuffer(opts.screen, sw, sh, 3, create=True) if opts.screen else None
+    if screen is not None and opts.display_delay_ms > 0 and not opts.lockstep:
+        screen = _DelayedScreen(screen, opts.display_delay_ms / 1e3)
     joy = VirtualJoystick(opts.joystick, create=True) if opts.joystick else None
     sender = UdpSender(*opts.udp) if opts.udp else None
     bar = _progress(opts)
