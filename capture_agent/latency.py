@@ -286,6 +286,23 @@ def steer_moves(t_ns: np.ndarray, steer: np.ndarray, rest_s: float = 0.3, eps: f
     return out
 
 
+def _steer_samples(rec) -> list[tuple[int, float]]:
+    """(receive ns, steer +1 = left) from the recording's raw CAR_TELEMETRY datagrams, else from its
+    Telemetry channel. The datagrams first: a Telemetry message is emitted per motion packet and the
+    game sends car telemetry after motion, so its steering is a frame stale (protocol.f1.ego)."""
+    from protocol import f1
+
+    steer = SteerRecorder()
+    for t, payload in rec.datagrams():
+        pkt = f1.decode(payload)
+        if not isinstance(pkt, f1.Rejection):
+            steer.on_packet(t, pkt)
+    t_ns, values = steer.arrays()
+    if len(t_ns):
+        return sorted(zip(t_ns.tolist(), values.tolist(), strict=True))
+    return sorted((t.receive_time_ns, t.steer) for t in rec.telemetry())
+
+
 def measure_display_delay(
     path: str | Path,
     max_delay_ms: float = 250.0,
@@ -296,8 +313,8 @@ def measure_display_delay(
 ) -> DisplayDelayReport:
     """Display delay from a recording of steering moves made with the car standing still.
 
-    Per move: the agent-clock receive time of the first telemetry in which the player's steering
-    left its resting value, and the capture time of the first later frame that differs from the
+    Per move: the agent-clock receive time of the first car-telemetry datagram in which the
+    player's steering left its resting value, and the capture time of the first later frame that differs from the
     frames grabbed before it (≥ ``min_pixels`` pixels changed by ≥ ``pixel_step`` grey levels:
     the steering wheel turned) — from each of the last ``rest_frames`` frames before it, so that
     a view that flickers between a few images while at rest does not count. The difference is telemetry → screen → grab, which is what the
@@ -308,7 +325,7 @@ def measure_display_delay(
     from protocol.recording import decode_image, open_recording
 
     rec = open_recording(path)
-    tel = sorted((t.receive_time_ns, t.steer) for t in rec.telemetry())
+    tel = _steer_samples(rec)
     rep = DisplayDelayReport(None, None, None, telemetry_samples=len(tel))
     rep.recorded_display_delay_ms = float(rec.metadata.get("display_delay_ms") or 0.0)
     cap, grey = [], []
@@ -327,7 +344,7 @@ def measure_display_delay(
     for i in steer_moves(t_ns, steer):
         t_tel = int(t_ns[i])
         # the last frame grabbed well before the move arrived (a screen may show a frame before its
-        # telemetry arrives: the simulator's does, by a few ms, so the delay may come out negative)
+        # telemetry arrives, so the delay may come out negative)
         ref = int(np.searchsorted(cap_ns, t_tel - int(lead_ms * 1e6))) - 1
         if ref < 0:
             continue
