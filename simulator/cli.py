@@ -95,6 +95,8 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("--look-seed draws a varied look: add --looks varied")
     if not 0.0 <= args.display_delay_ms <= 500.0:
         raise UsageError(f"--display-delay-ms must be in 0..500, got {args.display_delay_ms:g}")
+    if args.display_delay_ms and args.lockstep:
+        raise UsageError("--display-delay-ms delays frames in wall time: not with --lockstep")
     look_seed = args.seed if args.look_seed is None else args.look_seed
     opts = RunOptions(
         look=session_look(args.looks, look_seed) if args.looks != "plain" else None,

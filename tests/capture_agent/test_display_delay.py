@@ -85,3 +85,4 @@ def test_latency_display_measures_the_injected_delay(tmp_path):
 def test_latency_display_and_sim_mistakes(tmp_path):
     assert_usage_error(run_cli("latency", "display", str(tmp_path / "none.mcap")), "does not exist")
     assert_usage_error(run_cli("sim", "--display-delay-ms", "900", "--max-time", "1"), "--display-delay-ms", "0..500")
+    assert_usage_error(run_cli("sim", "--display-delay-ms", "33", "--lockstep"), "--display-delay-ms", "--lockstep")
