@@ -101,9 +101,14 @@ class ScreenBuffer:
             self._header["magic"] = _SCREEN_MAGIC
         else:
             self._shm = _open(screen_name(instance), 0, False)
-            self._header = np.ndarray((), _SCREEN_HEADER, self._shm.buf, 0)
-            if int(self._header["magic"]) != _SCREEN_MAGIC:
-                raise ValueError(f"shared memory {screen_name(instance)!r} is not a DeepRacing screen")
+            try:
+                self._header = np.ndarray((), _SCREEN_HEADER, self._shm.buf, 0)
+                if int(self._header["magic"]) != _SCREEN_MAGIC:
+                    raise ValueError(f"shared memory {screen_name(instance)!r} is not a DeepRacing screen")
+            except (TypeError, ValueError) as exc:  # too small or no magic yet: a simulator still creating it
+                self._header = None  # type: ignore[assignment]
+                self._shm.close()
+                raise ValueError(f"shared memory {screen_name(instance)!r} is not a DeepRacing screen (yet)") from exc
         self._owner = create
         self.torn_reads = 0
         self.width, self.height = int(self._header["width"]), int(self._header["height"])

@@ -50,6 +50,7 @@ class SimScreenSource(FrameSource):
         self.torn_retries = 0
         self.reattached = 0
         self._identity: int | None = None
+        self._not_ready: ValueError | None = None
         self._last_new = time.monotonic()
 
     def _open(self, deadline: float) -> bool:
@@ -60,7 +61,8 @@ class SimScreenSource(FrameSource):
                 self._identity = shm_identity(screen_name(self.instance))
                 self._buf = ScreenBuffer(self.instance)
                 self._last_new = time.monotonic()
-            except FileNotFoundError:
+            except (FileNotFoundError, ValueError) as exc:  # ValueError: a block whose header is not written yet
+                self._not_ready = exc if isinstance(exc, ValueError) else None
                 if time.monotonic() >= deadline:
                     return False
                 time.sleep(0.05)
@@ -70,6 +72,9 @@ class SimScreenSource(FrameSource):
         """Block until the simulator's screen exists; FileNotFoundError naming it otherwise."""
         if not self._open(time.monotonic() + (self.open_timeout_s if timeout_s is None else timeout_s)):
             from protocol.shm import screen_name
+
+            if self._not_ready is not None:
+                raise ValueError(f"{self._not_ready}: is a simulator still starting, or another program using it?")
 
             raise FileNotFoundError(
                 f"no simulator screen {screen_name(self.instance)!r}: is `deepracing sim --screen {self.instance}` running?"

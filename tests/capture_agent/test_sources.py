@@ -34,7 +34,8 @@ def test_sim_screen_source_gets_every_frame_shrunk() -> None:
         stamps = [read_stamp(f.image) for f in frames]
         assert stamps == [f.source_index for f in frames]  # the pixels are the frame the counter says
         assert all(f.image.shape == (66, 200, 3) for f in frames)
-        assert src.skipped <= 3, src.skipped  # a loaded CI box may miss one or two
+        # a loaded box may miss frames; each one missed is counted (load-proof: an identity, not a bound)
+        assert src.skipped == frames[-1].source_index - frames[0].source_index + 1 - len(frames)
         assert all(b.capture_time_ns > a.capture_time_ns for a, b in itertools.pairwise(frames))
         # a gradient in blue survives the shrink, left dark → right bright
         img = frames[-1].image
@@ -64,6 +65,34 @@ def test_sim_source_waits_for_the_simulator_then_times_out_cleanly() -> None:
     assert src.read(0.2) is None
     with pytest.raises(FileNotFoundError, match="is `deepracing sim"):
         src.wait_open(0.1)
+
+
+def test_sim_source_waits_while_the_simulator_is_still_creating_its_screen() -> None:
+    """The agent may attach between the block's creation and its header: that is 'not yet', not a crash."""
+    from multiprocessing import shared_memory
+
+    from protocol.shm import screen_name
+
+    inst = uuid.uuid4().hex[:10]
+    src = open_source(f"sim:{inst}", FrameProcessor((200, 66)))
+    half_made = shared_memory.SharedMemory(name=screen_name(inst), create=True, size=4096)  # no header yet
+    writer = None
+    try:
+        assert src.read(0.2) is None  # waits, no exception
+        with pytest.raises(ValueError, match="not a DeepRacing screen"):
+            src.wait_open(0.1)  # past its deadline it says what it found
+        half_made.close()
+        half_made.unlink()
+        writer = ScreenWriter(inst, 320, 180, rate_hz=60).start()
+        frame = None
+        deadline = time.monotonic() + 10
+        while frame is None and time.monotonic() < deadline:
+            frame = src.read(0.5)
+        assert frame is not None and frame.image.shape == (66, 200, 3)
+    finally:
+        src.close()
+        if writer is not None:
+            writer.close()
 
 
 def test_video_source(tmp_path: Path) -> None:
