@@ -1,7 +1,11 @@
 """Desktop or window capture: mss everywhere, dxcam on Windows when installed (faster, DXGI).
 
-Both are imported only here, when a screen source is opened. ``window:TITLE`` finds a window's
-rectangle on Windows (user32); elsewhere give the monitor and an ROI instead.
+Both are imported only here, when a screen source is opened. ``window:TITLE`` grabs a window's
+client area (no title bar or borders), asked anew on every grab so a moved or resized window is
+followed (window.py); it uses mss, which takes desktop coordinates. dxcam grabs whole outputs in
+their own coordinates, and telling which output a desktop rectangle lies on would need dxcam's
+private fields: for the fastest path give ``screen:N`` with the ``--roi`` from `deepracing calibrate`
+and a borderless window that stays put.
 """
 
 from __future__ import annotations
@@ -12,36 +16,9 @@ import numpy as np
 
 from capture_agent.resize import FrameProcessor
 from capture_agent.sources.base import CapturedFrame, FrameSource
+from capture_agent.sources.window import Rect, WindowSystem, WindowTracker, grab_region
 from protocol.clock_now import now_ns
 from protocol.errors import UsageError
-
-
-def window_rect(title: str) -> dict[str, int]:
-    """The screen rectangle of the top-level window whose title contains ``title`` (Windows)."""
-    if sys.platform != "win32":
-        raise UsageError("window capture by title works on Windows only; use screen[:MONITOR] with --roi")
-    import ctypes
-    from ctypes import wintypes
-
-    user32 = ctypes.windll.user32  # type: ignore[attr-defined]
-    found: list[int] = []
-
-    @ctypes.WINFUNCTYPE(wintypes.BOOL, wintypes.HWND, wintypes.LPARAM)
-    def _each(hwnd, _):
-        n = user32.GetWindowTextLengthW(hwnd)
-        if n and user32.IsWindowVisible(hwnd):
-            buf = ctypes.create_unicode_buffer(n + 1)
-            user32.GetWindowTextW(hwnd, buf, n + 1)
-            if title.lower() in buf.value.lower():
-                found.append(hwnd)
-        return True
-
-    user32.EnumWindows(_each, 0)
-    if not found:
-        raise UsageError(f"no visible window with {title!r} in its title")
-    rect = wintypes.RECT()
-    user32.GetWindowRect(found[0], ctypes.byref(rect))
-    return {"left": rect.left, "top": rect.top, "width": rect.right - rect.left, "height": rect.bottom - rect.top}
 
 
 class ScreenSource(FrameSource):
@@ -54,11 +31,13 @@ class ScreenSource(FrameSource):
         window: str | None = None,
         rate_hz: float | None = 60.0,
         backend: str = "auto",
+        windows: WindowSystem | None = None,
     ):
         super().__init__(processor, rate_hz or 60.0)
         self.monitor, self.window = monitor, window
         self._dxcam = None
         self._mss = None
+        self._tracker: WindowTracker | None = None
         if backend not in ("auto", "mss", "dxcam"):
             raise UsageError(f"screen backend {backend!r} is not auto, mss or dxcam")
         if backend in ("auto", "dxcam") and sys.platform == "win32" and window is None:
@@ -81,9 +60,10 @@ class ScreenSource(FrameSource):
                 self._mss = mss.MSS() if hasattr(mss, "MSS") else mss.mss()
             except Exception as exc:  # no display ($DISPLAY unset), no permission
                 raise UsageError(f"screen capture is not available here: {exc}") from None
-            if window is not None:
-                self._region = window_rect(window)
-            else:
+            self._tracker = WindowTracker(window, windows) if window is not None else None
+            mon0 = self._mss.monitors[0]  # the whole virtual desktop
+            self._desktop = Rect(mon0["left"], mon0["top"], mon0["width"], mon0["height"])
+            if window is None:
                 monitors = self._mss.monitors
                 if not 0 <= monitor < len(monitors):
                     raise UsageError(f"monitor {monitor} does not exist (this desktop has 1..{len(monitors) - 1})")
@@ -107,10 +87,18 @@ class ScreenSource(FrameSource):
                 return None
             small = self.processor(img, out)
         else:
-            shot = self._mss.grab(self._region)
+            region = self._region if self._tracker is None else grab_region(self._tracker, self._desktop)
+            if region is None:  # minimised, closed or off the desktop: no frame until it is back
+                return None
+            shot = self._mss.grab(region)
             small = self.processor(np.asarray(shot), out, bgr=True)  # BGRA
         self._index += 1
         return CapturedFrame(small, t, self._index)
+
+    @property
+    def window_moves(self) -> int:
+        """How many moves or resizes of the window the grabs have followed."""
+        return self._tracker.moves if self._tracker is not None else 0
 
     def close(self) -> None:
         if self._mss is not None:
