@@ -52,8 +52,10 @@ def parse_size(text: str, max_pixels: int | None = None) -> tuple[int, int]:
         w, h = (int(p) for p in text.lower().split("x"))
     except ValueError:
         raise ValueError(f"size {text!r} is not WIDTHxHEIGHT, e.g. 200x66") from None
-    if not (0 < w <= 8192 and 0 < h <= 8192) or (max_pixels is not None and w * h > max_pixels):
-        raise ValueError(f"size {text!r} out of range")
+    if not (0 < w <= 8192 and 0 < h <= 8192):
+        raise ValueError(f"size {text!r} out of range: width and height must be positive, at most 8192")
+    if max_pixels is not None and w * h > max_pixels:
+        raise ValueError(f"size {text!r} out of range: more than {max_pixels} pixels")
     return w, h
 
 

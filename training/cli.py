@@ -2,26 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import sys
 from pathlib import Path
 
-from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int, unit_float
+from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int, size_arg, unit_float
 from protocol.errors import UsageError
 
 MODELS = ("pilotnet", "cnn_lstm", "waypoint", "waypoint_no3d", "bezier", "bezier_no3d", "bezier_stream3d")
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 200x66, not {text!r}") from None
-    if w <= 0 or h <= 0:
-        raise argparse.ArgumentTypeError(f"size must be positive, not {text!r}")
-    return w, h
 
 
 def _session_arguments(p, sessions: int, speed_min: float) -> None:
@@ -51,7 +40,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/recordings"), help="directory for the .mcap sessions")
     _session_arguments(p, sessions=8, speed_min=0.8)
     p.add_argument("--frame-rate", type=positive_float, default=30.0, help="recorded frames per simulated second")
-    p.add_argument("--size", type=_size, default=(200, 66), help="frame size WIDTHxHEIGHT (model size)")
+    p.add_argument("--size", type=size_arg, default=(200, 66), help="frame size WIDTHxHEIGHT (model size)")
     p.add_argument("--encoding", choices=("raw", "jpeg"), default="raw", help="how frames are stored (default raw RGB)")
     p.add_argument(
         "--max-offset", type=nonneg_float, default=2.0, help="largest lateral offset of the followed line (m)"
@@ -71,7 +60,7 @@ def register(subparsers) -> None:
     p.add_argument("--horizon", type=positive_float, default=1.4, help="label horizon in seconds")
     p.add_argument("--points", type=positive_int, default=60, help="label samples over the horizon")
     p.add_argument("--order", type=positive_int, default=7, help="Bézier order of the fitted labels")
-    p.add_argument("--size", type=_size, default=(200, 66), help="model image size WIDTHxHEIGHT")
+    p.add_argument("--size", type=size_arg, default=(200, 66), help="model image size WIDTHxHEIGHT")
     p.add_argument("--val-fraction", type=unit_float, default=0.2, help="share of recordings held out")
     p.add_argument("--val", nargs="*", default=None, help="names of the recordings to hold out")
     p.add_argument("--max-slip", type=positive_float, default=20.0, help="drop frames sliding more than this (degrees)")
