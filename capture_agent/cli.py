@@ -287,6 +287,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_report(out: dict, json_path: Path | None, failure: str | None) -> None:
+    """Keep the report on disk even when the measurement failed: it says why (sample counts) better than a line."""
+    if json_path:
+        Path(json_path).write_text(json.dumps(out, indent=2))
+    if failure is not None:
+        print(json.dumps(out), file=sys.stderr)
+        raise UsageError(failure)
+
+
 def cmd_latency_ramp(args: argparse.Namespace) -> int:
     from capture_agent.joystick import open_backend
     from capture_agent.latency import SteerRecorder, ramp_test
@@ -320,15 +329,14 @@ def cmd_latency_ramp(args: argparse.Namespace) -> int:
         pipeline.stop()
         backend.apply(0.0, 0.0, 0.0)
         backend.close()
-    out = report.as_dict()
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
-    if report.lag_ms is None:
-        print(json.dumps(out), file=sys.stderr)
-        raise UsageError(
-            f"no usable telemetry steering came back ({report.telemetry_samples} samples): is the game/simulator "
-            f"sending to UDP port {listener.port} and reading {args.joystick}?"
-        )
+    _write_report(
+        report.as_dict(),
+        args.json,
+        failure=None
+        if report.lag_ms is not None
+        else f"no usable telemetry steering came back ({report.telemetry_samples} samples): is the game/simulator "
+        f"sending to UDP port {listener.port} and reading {args.joystick}?",
+    )
     for r in report.repeats:
         side = "left" if r.direction > 0 else "right"
         print(f"  {side:5s} lag {r.lag_ms:7.2f} ms  gain {r.gain:.3f}  r² {r.r2:.5f}  n={r.samples}")
@@ -346,15 +354,14 @@ def cmd_latency_display(args: argparse.Namespace) -> int:
         report = measure_display_delay(args.recording, max_delay_ms=args.max_delay_ms)
     except RecordingError as exc:
         raise UsageError(str(exc)) from None
-    out = report.as_dict()
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
-    if report.display_delay_ms is None:
-        print(json.dumps(out), file=sys.stderr)
-        raise UsageError(
-            f"no steering move with a frame change after it in {args.recording} ({report.telemetry_samples} "
-            f"telemetry samples, {report.frames} frames): record the wheel (--roi) while moving the steering"
-        )
+    _write_report(
+        report.as_dict(),
+        args.json,
+        failure=None
+        if report.display_delay_ms is not None
+        else f"no steering move with a frame change after it in {args.recording} ({report.telemetry_samples} "
+        f"telemetry samples, {report.frames} frames): record the wheel (--roi) while moving the steering",
+    )
     print(f"  moves (ms): {' '.join(f'{m:.1f}' for m in report.moves)}")
     print(
         f"telemetry → screen {report.display_delay_ms:.1f} ms (median of {len(report.moves)}, spread "
@@ -381,9 +388,7 @@ def cmd_latency_clock(args: argparse.Namespace) -> int:
     )
     if rep is None:
         raise UsageError(f"too little telemetry on UDP {info['port']} ({info['received']} datagrams) to fit a clock")
-    out = {**rep.as_dict(), **info}
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
+    _write_report({**rep.as_dict(), **info}, args.json, failure=None)
     r = rep.residual_ms
     ri = rep.inlier_residual_ms
     print(f"datagrams {info['received']} ({info['garbage']} garbage), fit samples {rep.n} ({rep.inliers} inliers)")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import re
 import subprocess
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +13,7 @@ import cv2
 import numpy as np
 
 from tests.launcher.cli_helpers import CLI
+from tests.net_helpers import start_logged
 
 REPO = Path(__file__).resolve().parents[2]
 CHECKPOINT = REPO / "inference_server" / "checkpoints" / "bezier_no3d.pt"
@@ -42,11 +42,7 @@ def start_server(extra: list[str], zenoh_listen: str | None, timeout_s: float = 
     argv = [*CLI, "server", "--checkpoint", str(CHECKPOINT), "--http-port", "0"]
     argv += ["--listen", zenoh_listen] if zenoh_listen else []
     argv += ["--token", TOKEN, "--accel", "eager", "--threads", "1", "--warmup-iters", "1", "--status-interval", "0"]
-    proc = subprocess.Popen(
-        [*argv, *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL
-    )
-    out: list[str] = []
-    threading.Thread(target=lambda: out.extend(iter(proc.stdout.readline, "")), daemon=True).start()
+    proc, out = start_logged([*argv, *extra])
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         ready = [ln for ln in out if "deepracing server: ready" in ln]

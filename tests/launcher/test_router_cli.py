@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
 import threading
-import time
 
 import pytest
 
 from tests.launcher.cli_helpers import CLI, assert_usage_error, run_cli
-from tests.net_helpers import free_port
+from tests.net_helpers import free_port, start_logged, wait_line
 
 
 def test_server_refuses_an_open_http_api_without_a_token():
@@ -71,17 +69,9 @@ def test_router_runs_on_its_listen_endpoint_and_reads_zenohd_files(tmp_path):
     port = free_port()
     conf = tmp_path / "router.json5"
     conf.write_text(f'{{ // zenohd format\n  mode: "router", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }} }}\n')
-    p = subprocess.Popen(
-        [*CLI, "router", "--config", str(conf)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-    lines: list[str] = []
-    threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True).start()
+    p, lines = start_logged([*CLI, "router", "--config", str(conf)])
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not any("listening on" in ln for ln in lines):
-            assert p.poll() is None, p.stderr.read()
-            time.sleep(0.05)
-        assert any(f"tcp/127.0.0.1:{port}" in ln for ln in lines), lines
+        assert f"tcp/127.0.0.1:{port}" in wait_line(p, lines, "listening on"), lines
         ep = [f"tcp/127.0.0.1:{port}"]
         a = zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="client", connect=ep).to_json5()))
         b = zenoh.open(zenoh.Config.from_json5(ZenohSettings(mode="client", connect=ep).to_json5()))
@@ -138,20 +128,9 @@ def test_a_zenohd_file_with_tls_plus_the_fleet_flags_starts_with_access_control(
 }}
 """
     )
-    p = subprocess.Popen(
-        [*CLI, "router", "--config", str(conf), "--cars", "A", "--servers", "gpu0"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    lines: list[str] = []
-    threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True).start()
+    p, lines = start_logged([*CLI, "router", "--config", str(conf), "--cars", "A", "--servers", "gpu0"])
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not lines:
-            assert p.poll() is None, p.stderr.read()
-            time.sleep(0.05)
-        assert lines and f"tls/127.0.0.1:{port}" in lines[0] and "access control on" in lines[0], lines
+        assert f"tls/127.0.0.1:{port}" in wait_line(p, lines, "access control on"), lines
     finally:
         p.terminate()
         assert p.wait(15) == 0

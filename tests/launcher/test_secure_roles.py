@@ -8,7 +8,6 @@ controller holding car B's certificate that claims car A is not heard.
 from __future__ import annotations
 
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from launcher.certs import ensure_ca, issue  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.zenoh_config import ZenohSettings, ZenohTls  # noqa: E402
 from tests.launcher.cli_helpers import CLI  # noqa: E402
-from tests.net_helpers import free_port  # noqa: E402
+from tests.net_helpers import free_port, start_logged, wait_line  # noqa: E402
 
 
 def _tls_flags(pki: Path, cn: str) -> list[str]:
@@ -29,12 +28,7 @@ def _tls_flags(pki: Path, cn: str) -> list[str]:
 
 
 def _start(args: list[str]) -> tuple[subprocess.Popen, list[str]]:
-    p = subprocess.Popen(
-        [*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL
-    )
-    out: list[str] = []
-    threading.Thread(target=lambda: out.extend(iter(p.stdout.readline, "")), daemon=True).start()
-    return p, out
+    return start_logged([*CLI, *args])
 
 
 def _stop(p: subprocess.Popen) -> None:
@@ -59,11 +53,7 @@ def test_controller_cli_through_the_secure_router(tmp_path):
     procs = [router]
     agent = None
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not any("access control on" in ln for ln in rout):
-            assert router.poll() is None, rout
-            time.sleep(0.05)
-        assert any("access control on" in ln for ln in rout), rout
+        wait_line(router, rout, "access control on")
         s = ZenohSettings(mode="client", connect=[ep], tls=ZenohTls(ca=pki / "ca.pem", cert=pki / "agent-A.pem", key=pki / "agent-A.key", mtls=True))  # fmt: skip
         agent = zenoh.open(zenoh.Config.from_json5(s.to_json5()))
         got: list[float] = []

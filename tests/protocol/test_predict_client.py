@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 import time
 
 import cv2
@@ -27,7 +26,7 @@ from protocol.predict_client import (
 )
 from tests.launcher.cli_helpers import CLI, run_cli
 from tests.launcher.predict_helpers import TOKEN, de_casteljau, server_api, start_server, window
-from tests.net_helpers import free_port
+from tests.net_helpers import free_port, start_logged, wait_line
 
 
 @pytest.fixture(scope="module")
@@ -172,15 +171,10 @@ def test_through_the_secure_router_an_observer_may_query_and_a_cars_agent_may_no
 
     ep = f"tls/127.0.0.1:{free_port()}"
     router_argv = [*CLI, "router", "--listen", ep, *tls("router"), "--cars", "A", "--servers", "gpu0", "--observers", "observer"]  # fmt: skip
-    router = subprocess.Popen(router_argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    rout: list[str] = []
-    threading.Thread(target=lambda: rout.extend(iter(router.stdout.readline, "")), daemon=True).start()
+    router, rout = start_logged(router_argv)
     srv = None
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not any("access control on" in ln for ln in rout):
-            assert router.poll() is None, rout
-            time.sleep(0.05)
+        wait_line(router, rout, "access control on", 60)
         srv = start_server(["--name", "gpu0", "--mode", "client", "--connect", ep, *tls("server-gpu0")], None)
         images = window(7)
         expect = np.array(server_api(srv.url, images)["control_points"])
