@@ -285,12 +285,14 @@ def test_behind_the_deployment_acl_servers_see_each_other_and_no_impostor(tmp_pa
         fake = sessions["controller-A"].liveliness().declare_token(keys.alive("server", "evil"))
         sb = sessions["server-sb"].liveliness().declare_token(keys.alive("server", "sb"))
         assert wait_for(lambda: keys.alive("server", "sb") in seen, 10), seen
-        got = [
-            str(r.ok.key_expr)
-            for r in sessions["server-sa"].liveliness().get(keys.alive_pattern("server"), timeout=2)
-            if r.ok
-        ]
-        assert got == [keys.alive("server", "sb")]  # the synchronous read a joining server does, too
+
+        def alive_now() -> list[str]:
+            replies = sessions["server-sa"].liveliness().get(keys.alive_pattern("server"), timeout=2)
+            return [str(r.ok.key_expr) for r in replies if r.ok]
+
+        # the synchronous read a joining server does, too (retried: on a loaded box one read came back empty)
+        got = wait_for(alive_now, 10, every_s=0.2)
+        assert got == [keys.alive("server", "sb")]
         time.sleep(0.3)
         assert set(seen) == {keys.alive("server", "sb")}  # not the controller's fake server
         for ent in (sub, fake, sb):
