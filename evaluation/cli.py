@@ -24,7 +24,11 @@ def register(subparsers) -> None:
     p.set_defaults(func=_openloop)
 
     p = subparsers.add_parser("evaluate-closedloop", help="drive the simulator with a model in lockstep (in-process)")
-    p.add_argument("checkpoint", type=Path, help="the model that drives (a waypoint or Bézier checkpoint)")
+    p.add_argument(
+        "checkpoint",
+        type=Path,
+        help="the model that drives: a trajectory model (pure pursuit follows its curve) or an end-to-end one (its controls apply)",
+    )
     p.add_argument(
         "--track", default="builtin", help="built-in name (default builtin), a TUMFTM CSV or a trackfile prefix"
     )
