@@ -1,4 +1,4 @@
-"""``deepracing evaluate-openloop`` and ``deepracing evaluate-closedloop``."""
+"""``deepracing evaluate-openloop``, ``evaluate-closedloop`` and ``evaluate-compare``."""
 
 from __future__ import annotations
 
@@ -63,6 +63,16 @@ def register(subparsers) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_closedloop)
 
+    p = subparsers.add_parser(
+        "evaluate-compare", help="the paper's closed-loop table beside ours, from a comparison run's reports"
+    )
+    p.add_argument(
+        "runs", type=Path, help="the run directory of scripts/paper_comparison.sh (default there: runs/paper)"
+    )
+    p.add_argument("--out", type=Path, required=True, help="where comparison.md, comparison.json and plots go")
+    p.add_argument("--no-plots", action="store_true", help="write the table without plots")
+    p.set_defaults(func=_compare)
+
 
 def _openloop(args) -> int:
     from evaluation.openloop import evaluate_openloop, markdown_table
@@ -89,4 +99,17 @@ def _closedloop(args) -> int:
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))
+    return 0
+
+
+def _compare(args) -> int:
+    from evaluation.comparison import write_comparison
+    from protocol.errors import UsageError
+
+    if not args.runs.is_dir():
+        raise UsageError(f"{args.runs} is not a directory (run scripts/paper_comparison.sh first)")
+    report = write_comparison(args.runs, args.out, make_plots=not args.no_plots)
+    print((args.out / "comparison.md").read_text())
+    done = sum(r["status"] == "done" for r in report["results"])
+    print(f"{done} of {len(report['results'])} configurations evaluated; report: {args.out / 'comparison.md'}")
     return 0
