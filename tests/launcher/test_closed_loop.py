@@ -88,29 +88,34 @@ def _demo(
 def _replay(recording: Path, ckpt: Path):
     """Yield (frame_id, recorded frame, in-process render, in-process state, recorded window or None,
     first recorded command of that frame or None), stepping an in-process simulator once per recorded
-    command (lockstep: one joystick write = one simulator frame)."""
+    command (lockstep: one joystick write = one simulator frame) until it reaches the frame's own
+    simulator time (a sim frame carries it exactly). Frames are placed by that time, not by where the
+    agent's threads logged them: on a loaded box a command was logged after the frame it produced."""
     from protocol.recording import open_recording
     from simulator.world import SimConfig, Simulator
 
     events = sorted(open_recording(recording).events(("frame", "command")), key=lambda e: e[1])
+    commands = [v for kind, _t, v in events if kind == "command"]
+    frames = sorted((v for kind, _t, v in events if kind == "frame"), key=lambda f: f[0].frame_id)
+    first_cmd: dict = {}
+    for c in commands:
+        if not c.safe and c.source_frame_id is not None:
+            first_cmd.setdefault(c.source_frame_id, c)
     sim = Simulator(SimConfig(track="builtin", frame_rate=60.0), seed=0)
     st = sim.reset()
-    pending, first_cmd, window = [], {}, []
-    frames = []
-    for kind, _t, value in events:
-        if kind == "command":
-            pending.append(value)
-            if not value.safe and value.source_frame_id is not None:
-                first_cmd.setdefault(value.source_frame_id, value)
-        else:
-            frames.append((value, pending))
-            pending = []
     from inference_server.models.base import read_metadata
 
     md = read_metadata(ckpt)
-    for (meta, data), before in frames:
-        for c in before:
+    window: list[np.ndarray] = []
+    applied = 0
+    for meta, data in frames:
+        assert meta.session_time is not None, meta
+        while sim.time < meta.session_time - 0.5 * sim.dt:
+            assert applied < len(commands), f"frame {meta.frame_id} at {meta.session_time} s: commands ran out"
+            c = commands[applied]
             st = sim.step(c.steer, c.throttle, c.brake)
+            applied += 1
+        assert abs(sim.time - meta.session_time) < 0.5 * sim.dt, (meta.frame_id, sim.time, meta.session_time)
         rec = np.frombuffer(data, np.uint8).reshape(meta.height, meta.width, 3)
         window.append(rec)
         del window[: -md.context_length]
