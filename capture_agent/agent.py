@@ -77,12 +77,40 @@ class Agent:
 
     # ---- lifecycle ----
     def start(self) -> Agent:
-        """Open everything; on failure close what was opened and re-raise."""
+        """Open everything; on failure close what was opened and re-raise.
+
+        What can fail for a user's reason (Zenoh, the UDP port, the capture file, the pad, the frame
+        source) opens first and the recording last, so a start that fails leaves an earlier recording at
+        the same path untouched; nothing flows (no datagram is read) before the recorder is in place.
+        """
         s = self.settings
         try:
             # every thread started here (recording writer, Zenoh, telemetry, UDP, deadman) is a
             # helper: SCHED_BATCH, so that waking up it never preempts the capture loop (sched.py)
             with helper_threads(s.helper_threads) as self.helper_threads:
+                from capture_agent.publish import AgentPublisher
+                from capture_agent.telemetry.pipeline import TelemetryPipeline
+
+                self.publisher = AgentPublisher(s.zenoh, s.car)
+                self.pipeline = TelemetryPipeline(
+                    s.car, self.clock, self.publisher, None, s.publish_raw, all_cars=s.all_cars
+                )
+                if s.udp_port is not None:
+                    from capture_agent.telemetry.udp import UdpListener
+
+                    self.listener = UdpListener(self.pipeline.submit, s.udp_host, s.udp_port, s.udp_rcvbuf)  # binds
+                if s.replay_capture is not None:
+                    from capture_agent.telemetry.replay import CaptureFeeder
+
+                    self.feeder = CaptureFeeder(s.replay_capture, self.pipeline.submit, s.replay_speed, loop=s.loop)
+                if s.joystick != "none":
+                    from capture_agent.joystick import open_backend
+                    from capture_agent.joystick.deadman import CommandApplier
+
+                    own_clock = bool(s.frame_source and s.frame_source != "none")  # it stamps the frames
+                    self.applier = CommandApplier(open_backend(s.joystick), s.calibration, s.deadman, own_clock)
+                if s.frame_source and s.frame_source != "none":
+                    self.source = self._open_source()
                 if s.record is not None:
                     from protocol.recording import RecordingWriter
 
@@ -99,51 +127,32 @@ class Agent:
                         chunk_size=s.record_chunk_kb * 1024,
                         compression=s.record_compression,
                     )
-                from capture_agent.publish import AgentPublisher
-
-                self.publisher = AgentPublisher(s.zenoh, s.car)
-                from capture_agent.telemetry.pipeline import TelemetryPipeline
-
-                self.pipeline = TelemetryPipeline(
-                    s.car, self.clock, self.publisher, self.recorder, s.publish_raw, all_cars=s.all_cars
-                ).start()
-                if s.udp_port is not None:
-                    from capture_agent.telemetry.udp import UdpListener
-
-                    self.listener = UdpListener(self.pipeline.submit, s.udp_host, s.udp_port, s.udp_rcvbuf).start()
-                if s.replay_capture is not None:
-                    from capture_agent.telemetry.replay import CaptureFeeder
-
-                    self.feeder = CaptureFeeder(
-                        s.replay_capture, self.pipeline.submit, s.replay_speed, loop=s.loop
-                    ).start()
-                if s.joystick != "none":
-                    from capture_agent.joystick import open_backend
-                    from capture_agent.joystick.deadman import CommandApplier
-
-                    own_clock = bool(s.frame_source and s.frame_source != "none")  # it stamps the frames
-                    self.applier = CommandApplier(open_backend(s.joystick), s.calibration, s.deadman, own_clock)
+                    self.pipeline.recorder = self.recorder
+                self.pipeline.start()
+                if self.listener is not None:
+                    self.listener.start()
+                if self.feeder is not None:
+                    self.feeder.start()
                 self.publisher.on_command(self._on_command, on_error=self.log)
-                if s.frame_source and s.frame_source != "none":
-                    import cv2
-
-                    from capture_agent.resize import FrameProcessor
-                    from capture_agent.sources import open_source
-
-                    if s.resize_threads:
-                        cv2.setNumThreads(s.resize_threads)
-
-                    processor = FrameProcessor(s.size, s.roi_box, s.resize)
-                    if not s.allow_aspect_mismatch:
-                        processor.on_uncropped_size = self._warn_squeezed
-                    self.source = open_source(
-                        s.frame_source, processor, s.rate_hz, loop=s.loop, screen_backend=s.screen_backend
-                    )
         except BaseException:
             self.close()
             raise
         self._started = True
         return self
+
+    def _open_source(self):
+        import cv2
+
+        from capture_agent.resize import FrameProcessor
+        from capture_agent.sources import open_source
+
+        s = self.settings
+        if s.resize_threads:
+            cv2.setNumThreads(s.resize_threads)
+        processor = FrameProcessor(s.size, s.roi_box, s.resize)
+        if not s.allow_aspect_mismatch:
+            processor.on_uncropped_size = self._warn_squeezed
+        return open_source(s.frame_source, processor, s.rate_hz, loop=s.loop, screen_backend=s.screen_backend)
 
     def _warn_squeezed(self, width: int, height: int) -> None:
         """Without a ROI the whole source is resized to the model input: warn (once per source size)

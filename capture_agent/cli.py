@@ -225,11 +225,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if rec.stats:
         total = sum(int(rec.stats.get(f"{c}.written", 0)) for c in ("frame", "telemetry/raw", "telemetry", "command"))
     session = zenoh.open(zenoh.Config.from_json5(zenoh_settings(args).to_json5()))
-    drop = {"congestion_control": zenoh.CongestionControl.DROP, "express": True}
+    congestion = zenoh.CongestionControl.BLOCK if args.lossless else zenoh.CongestionControl.DROP
+    live = {"congestion_control": congestion, "express": True}
     pubs = {
-        "frame": session.declare_publisher(keys.frame(car), **drop),
-        "telemetry": session.declare_publisher(keys.telemetry(car), **drop),
-        "datagram": session.declare_publisher(keys.telemetry_raw(car), **drop),
+        "frame": session.declare_publisher(keys.frame(car), **live),
+        "telemetry": session.declare_publisher(keys.telemetry(car), **live),
+        "datagram": session.declare_publisher(keys.telemetry_raw(car), **live),
         "command": session.declare_publisher(keys.command(car)),
     }
     token = session.liveliness().declare_token(keys.alive("agent", car))
@@ -429,6 +430,11 @@ def register(subparsers) -> None:
     p.add_argument("--commands", action="store_true", help="also republish recorded commands")
     p.add_argument("--keep-times", action="store_true", help="keep recorded time stamps (default: stamp now)")
     p.add_argument("--loop", action="store_true", help="start again from the beginning at the end (until Ctrl-C)")
+    p.add_argument(
+        "--lossless", action="store_true",
+        help="never drop a message when a subscriber falls behind: the replay waits for it instead (default: drop, "
+        "as the live agent does, so a slow consumer sees the newest frame)",
+    )  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_replay)

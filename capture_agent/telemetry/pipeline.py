@@ -151,6 +151,8 @@ class TelemetryPipeline:
         """Wait until everything submitted so far is processed."""
         import time
 
+        if not self._thread.is_alive():  # never started (a failed agent start) or stopped: nothing in flight
+            return self._queue.empty()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self._queue.empty() and self._idle.is_set():

@@ -164,7 +164,8 @@ class CaptureFeeder:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2.0)
+        if self._thread.is_alive():  # an agent whose start failed never started it
+            self._thread.join(timeout=2.0)
 
 
 def _lateness_ms(late_ns: list[int]) -> dict[str, float]:

@@ -39,3 +39,27 @@ def test_a_video_that_is_not_one_and_a_bad_car_id(tmp_path):
     assert_usage_error(r, f"cannot open {junk} as a video")  # and no FFmpeg warning line beside it
     r = run_cli("agent", "--frame-source", "none", "--no-udp", "--seconds", "1", "--car", "a/b")
     assert_usage_error(r, "car id 'a/b'")
+
+
+def test_a_start_that_fails_leaves_an_earlier_recording_untouched(tmp_path):
+    """Each thing a user gets wrong after naming the file (a taken UDP port, a missing video, a pad that
+    does not exist) fails the start before the recording is opened: the earlier stint at that path stays."""
+    import socket
+
+    earlier = tmp_path / "stint1.mcap"
+    content = bytes(range(256)) * 64  # stands for an earlier recording: any bytes, compared exactly
+    earlier.write_bytes(content)
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    try:
+        port = str(taken.getsockname()[1])
+        for flags, needle in (
+            (["--frame-source", "none", "--udp-host", "127.0.0.1", "--udp-port", port], port),
+            (["--frame-source", f"video:{tmp_path / 'missing.mp4'}", "--no-udp"], "missing.mp4"),
+            (["--frame-source", "none", "--no-udp", "--joystick", "vjoy:1"], "vJoy"),
+        ):
+            r = run_cli("record", str(earlier), *flags, "--seconds", "1")
+            assert_usage_error(r, needle)
+            assert earlier.read_bytes() == content, flags
+    finally:
+        taken.close()

@@ -144,7 +144,7 @@ def test_agent_subprocess_publishes_records_and_drives_the_joystick(tmp_path: Pa
             listener.declare_subscriber(keys.telemetry_raw("replayed"), _inc("raw")),
         ]
         out = subprocess.run(
-            [PYTHON, "-m", "launcher.main", "replay", str(rec_path), "--speed", "8", "--car", "replayed", "--quiet",
+            [PYTHON, "-m", "launcher.main", "replay", str(rec_path), "--speed", "8", "--lossless", "--car", "replayed", "--quiet",
              "--connect", f"tcp/127.0.0.1:{zport2}"],
             capture_output=True, text=True, timeout=120,
         )  # fmt: skip
@@ -152,9 +152,12 @@ def test_agent_subprocess_publishes_records_and_drives_the_joystick(tmp_path: Pa
         summary = json.loads(out.stdout.strip().splitlines()[-1])
         assert summary["replayed"]["frame"] == counts["frame"]
         assert summary["replayed"]["datagram"] == counts["telemetry/raw"]
-        # DROP congestion control may shed some under CPU starvation; the bulk must arrive
+        # --lossless: nothing is shed when this subscriber falls behind (without it, at 8x beside a CI run and
+        # a training run, 27 % were); only what went out before the replay's session had found the
+        # subscriber may be missing
         assert wait_for(lambda: rgot["frames"] >= counts["frame"] * 0.8, 20), rgot
         assert rgot["telemetry"] >= counts["telemetry"] * 0.8
+        print(f"replayed --lossless: {rgot} of {dict(counts)}")
         for s in rsubs:
             s.undeclare()
     finally:
