@@ -163,9 +163,9 @@ def settings_from_args(args: argparse.Namespace):
 
 def _run_agent(settings, seconds: float | None, max_frames: int | None) -> int:
     from capture_agent.agent import Agent
-    from protocol.zenoh_config import ensure_listen_free
+    from protocol.zenoh_config import ensure_ready
 
-    ensure_listen_free(settings.zenoh)
+    ensure_ready(settings.zenoh)
 
     agent = Agent(settings)
 
@@ -213,6 +213,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from protocol import keys
     from protocol.frame_codec import encode_frame
     from protocol.recording import datagram_wire, open_recording
+    from protocol.zenoh_config import ensure_ready
     from protocol.zenoh_config import settings_from_args as zenoh_settings
 
     rec = open_recording(args.file)
@@ -224,7 +225,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     total = None
     if rec.stats:
         total = sum(int(rec.stats.get(f"{c}.written", 0)) for c in ("frame", "telemetry/raw", "telemetry", "command"))
-    session = zenoh.open(zenoh.Config.from_json5(zenoh_settings(args).to_json5()))
+    zs = zenoh_settings(args)
+    ensure_ready(zs)
+    session = zenoh.open(zenoh.Config.from_json5(zs.to_json5()))
     congestion = zenoh.CongestionControl.BLOCK if args.lossless else zenoh.CongestionControl.DROP
     live = {"congestion_control": congestion, "express": True}
     pubs = {

@@ -145,9 +145,9 @@ def _run(args: argparse.Namespace) -> int:
         level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr
     )
     from controller.node import ControllerNode, open_session
-    from protocol.zenoh_config import ensure_listen_free
+    from protocol.zenoh_config import ensure_ready
 
-    ensure_listen_free(settings.zenoh)
+    ensure_ready(settings.zenoh)
 
     stop = threading.Event()
 

@@ -134,13 +134,13 @@ def _run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     from inference_server.config import HTTP_PORT_HINT
     from protocol.argtypes import ensure_tcp_port_free
-    from protocol.zenoh_config import ensure_listen_free
+    from protocol.zenoh_config import ensure_ready
 
     # the ports first, before even importing torch: a taken one is an error now, not after seconds
     # of loading and timing the model (open_http probes again, for callers other than this CLI)
     if settings.http:
         ensure_tcp_port_free(settings.http_host, settings.http_port, "--http-port", HTTP_PORT_HINT)
-    ensure_listen_free(settings.zenoh)
+    ensure_ready(settings.zenoh)
     settings.check_exposure()  # a token beyond loopback, before anything listens
     from inference_server.service import InferenceService
 

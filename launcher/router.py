@@ -148,7 +148,7 @@ def deployment_acl(
 def router_config(args: argparse.Namespace) -> dict[str, Any] | None:
     """The router's config from the flags as a dict; None when ``--config`` (zenohd's file) decides."""
     from protocol.errors import UsageError
-    from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, tls_args
+    from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings, ensure_ready, tls_args
 
     acl = None
     if args.cars or args.servers or args.observers:
@@ -174,6 +174,8 @@ def router_config(args: argparse.Namespace) -> dict[str, Any] | None:
         )
     except ValidationError as exc:
         raise UsageError(f"invalid router options: {describe_validation_error(exc)}") from None
+    if not args.print_config:  # printing a config for another host names that host's files
+        ensure_ready(s)
     return json.loads(s.to_json5())
 
 

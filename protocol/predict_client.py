@@ -315,7 +315,7 @@ class ZenohPredictClient:
         from pydantic import ValidationError
 
         from protocol.settings import describe_validation_error
-        from protocol.zenoh_config import ZenohSettings, ZenohTls, split_endpoint
+        from protocol.zenoh_config import ZenohSettings, ZenohTls, missing_tls_files, split_endpoint
 
         try:
             split_endpoint(endpoint)
@@ -331,6 +331,8 @@ class ZenohPredictClient:
             raise PredictError(f"invalid Zenoh options: {describe_validation_error(exc)}", "bad_endpoint") from None
         if endpoint.startswith("tls/") and ca is None:
             raise PredictError(f"{endpoint}: a tls/ endpoint needs the CA that signed the server's certificate (--ca)")
+        if missing := missing_tls_files(tls):
+            raise PredictError(f"TLS file not found: {', '.join(missing)}", "bad_endpoint")
         self.endpoint, self.car, self.token, self.timeout_s = endpoint, car, token, timeout_s
         import zenoh
 

@@ -92,6 +92,27 @@ def endpoint_arg(text: str) -> str:
     return text
 
 
+def missing_tls_files(tls: ZenohTls | None) -> list[str]:
+    """``"tls.ca /path"`` for each configured TLS file that is not there: Zenoh itself would only time out."""
+    if tls is None:
+        return []
+    return [
+        f"tls.{name} {path}"
+        for name in ("ca", "cert", "key")
+        if (path := getattr(tls, name)) and not Path(path).is_file()
+    ]
+
+
+def ensure_ready(settings: ZenohSettings, what: str = "--listen") -> None:
+    """Before a role's slow start-up: its TLS files exist (else Zenoh waits out the connect timeout and
+    reports a timeout) and its TCP listen ports are free; UsageError naming the file or port otherwise."""
+    from protocol.errors import UsageError
+
+    if missing := missing_tls_files(settings.tls):
+        raise UsageError(f"TLS file not found: {', '.join(missing)} (--zenoh-ca/--zenoh-cert/--zenoh-key)")
+    ensure_listen_free(settings, what)
+
+
 def ensure_listen_free(settings: ZenohSettings, what: str = "--listen") -> None:
     """UsageError when a TCP listen endpoint's port is taken, checked before a role's slow start-up."""
     from protocol.argtypes import ensure_tcp_port_free

@@ -103,3 +103,35 @@ def test_a_dead_link_is_closed_after_the_lease_and_reconnects_quickly():
     assert own == 5000
     with pytest.raises(ValidationError):
         ZenohSettings(lease_ms=50)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["agent", "--frame-source", "none", "--no-udp", "--seconds", "1"],
+        ["controller"],
+        ["replay", "REC"],
+        ["router", "--listen", "tls/127.0.0.1:0", "--zenoh-mtls"],
+        ["server", "--http-port", "0"],
+    ],
+    ids=lambda a: a[0],
+)
+def test_a_missing_tls_file_is_one_line_before_any_connect_timeout(tmp_path, argv):
+    """Zenoh itself waits out its connect timeout and reports a timeout; each role names the file at once."""
+    from launcher.certs import ensure_ca, issue
+    from tests.launcher.cli_helpers import assert_usage_error, run_cli
+
+    pki = tmp_path / "pki"
+    ensure_ca(pki)
+    issue(pki, "host")
+    rec = tmp_path / "r.mcap"
+    if "REC" in argv:
+        from protocol.recording import RecordingWriter
+
+        RecordingWriter(rec, car_id="0").close()
+    argv = [str(rec) if a == "REC" else a for a in argv]
+    gone = tmp_path / "nowhere" / "ca.pem"
+    tls = ["--zenoh-ca", str(gone), "--zenoh-cert", str(pki / "host.pem"), "--zenoh-key", str(pki / "host.key")]
+    connect = [] if argv[0] == "router" else ["--connect", "tls/127.0.0.1:9"]
+    # the message is the role's own preflight: a connect timeout would say "Timeout", after 30 s
+    assert_usage_error(run_cli(*argv, *connect, *tls, timeout=60), "TLS file not found", f"tls.ca {gone}")
