@@ -387,7 +387,7 @@ def cmd_latency_clock(args: argparse.Namespace) -> int:
         host=args.udp_host,
         seconds=args.seconds,
         send_capture=args.send_capture,
-        capture_seconds=args.capture_seconds,
+        capture_seconds=args.seconds if args.capture_seconds is None else args.capture_seconds,
         progress=None,
     )
     if rep is None:
@@ -459,7 +459,10 @@ def register(subparsers) -> None:
     clock = lsub.add_parser("clock", help="clock-sync report (slope, intercept, r², residuals)")
     clock.add_argument("--udp-host", default="0.0.0.0", help="address to receive the telemetry on (default 0.0.0.0)")
     clock.add_argument("--udp-port", type=port, default=20777, help="telemetry UDP port (default 20777; 0 = any)")
-    clock.add_argument("--seconds", type=positive_float, default=20.0, help="how long to listen")
+    clock.add_argument(
+        "--seconds", type=positive_float, default=20.0,
+        help="how long to listen (default 20); with --send-capture also how much of it is sent, unless --capture-seconds",
+    )  # fmt: skip
     clock.add_argument("--send-capture", type=Path, metavar="PCAP", help="send this capture to the port in real time")
     clock.add_argument("--capture-seconds", type=positive_float, help="send only the first seconds of the capture")
     clock.add_argument("--json", type=Path, help="write the report here")

@@ -46,13 +46,8 @@ if (-not (Test-Path $VenvPy)) {
     & $py -m venv $Venv
     if ($LASTEXITCODE -ne 0) { throw "setup: python -m venv failed" }
 }
-# Python before 3.13 reads time.monotonic() from GetTickCount64 on Windows (15.6 ms steps; 3.13
-# moved it to QueryPerformanceCounter, CPython gh-88494): every capture and telemetry stamp of the
-# agent would be that coarse
-& $VenvPy -c "import sys; sys.exit(sys.version_info < (3, 13))"
-if ($LASTEXITCODE -ne 0) {
-    Say "warning: this Python is older than 3.13: its monotonic clock ticks every 15.6 ms on Windows, so frame and telemetry stamps (clock sync, ramp test, labels) are that coarse; install Python 3.13+ and rerun with a fresh $Venv"
-}
+# Python before 3.13 reads time.monotonic() from GetTickCount64 on Windows (15.6 ms steps, CPython
+# gh-88494); the agent stamps with protocol.clock_now.now_ns() (perf_counter_ns there), so 3.11+ is fine
 $pip = @("-m", "pip", "--disable-pip-version-check")
 & $VenvPy @pip install -q --upgrade pip
 if ($LASTEXITCODE -ne 0) { throw "setup: pip upgrade failed" }

@@ -183,13 +183,16 @@ def main(argv: list[str] | None = None) -> int:
     import json
 
     p = argparse.ArgumentParser(prog="python -m capture_agent.telemetry.replay", description=main.__doc__)
-    p.add_argument("capture", type=Path)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=20777)
+    p.add_argument("capture", type=Path, help="a pcap/pcapng capture of the game's UDP telemetry")
+    p.add_argument("--host", default="127.0.0.1", help="where to send (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=20777, help="UDP port to send to (default 20777, the game's)")
     p.add_argument("--seconds", type=float, help="only the first seconds of the capture")
     p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 0 = as fast as possible")
-    p.add_argument("--loops", type=int, default=1)
-    p.add_argument("--pace", choices=["session", "capture"], default="session")
+    p.add_argument("--loops", type=int, default=1, help="send the capture this many times (default 1)")
+    p.add_argument(
+        "--pace", choices=["session", "capture"], default="session",
+        help="pace by the packets' session time (default; as the game sent them) or by the capture's own stamps",
+    )  # fmt: skip
     p.add_argument("--normal-priority", action="store_true", help="do not try SCHED_FIFO / nice −10")
     p.add_argument("--lateness-list", action="store_true", help="also print every datagram's send lateness (µs)")
     args = p.parse_args(argv)
