@@ -44,7 +44,10 @@ def describe_validation_error(exc: ValidationError) -> str:
     parts = []
     for e in exc.errors():
         loc = ".".join(str(p) for p in e.get("loc", ())) or "settings"
-        parts.append(f"{loc}: {e.get('msg', '')}")
+        msg = e.get("msg", "")
+        if e.get("type") == "value_error":  # our validators' own words, without pydantic's "Value error, "
+            msg = msg.removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}")
     return "; ".join(parts)
 
 

@@ -43,3 +43,29 @@ def test_mistakes_are_one_line_usage_errors(tmp_path, name, text, match):
 def test_missing_file_is_named(tmp_path):
     with pytest.raises(UsageError, match="does not exist"):
         _Demo.load(tmp_path / "nope.toml", "demo")
+
+
+def test_a_validators_message_reaches_the_user_without_pydantics_prefix():
+    """``roi: ROI … has aspect …``, not ``roi: Value error, ROI …``: the one line is ours."""
+    from pydantic import BaseModel, ValidationError, field_validator
+
+    from protocol.settings import describe_validation_error
+
+    class Box(BaseModel):
+        roi: int
+
+        @field_validator("roi")
+        @classmethod
+        def _even(cls, v: int) -> int:
+            if v % 2:
+                raise ValueError(f"ROI {v} is odd")
+            return v
+
+    try:
+        Box(roi=3)
+    except ValidationError as exc:
+        assert describe_validation_error(exc) == "roi: ROI 3 is odd"
+    try:
+        Box(roi="x")
+    except ValidationError as exc:  # pydantic's own messages stay as they are
+        assert describe_validation_error(exc).startswith("roi: Input should be a valid integer")
