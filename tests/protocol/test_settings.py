@@ -61,11 +61,9 @@ def test_a_validators_message_reaches_the_user_without_pydantics_prefix():
                 raise ValueError(f"ROI {v} is odd")
             return v
 
-    try:
+    with pytest.raises(ValidationError) as odd:
         Box(roi=3)
-    except ValidationError as exc:
-        assert describe_validation_error(exc) == "roi: ROI 3 is odd"
-    try:
+    assert describe_validation_error(odd.value) == "roi: ROI 3 is odd"
+    with pytest.raises(ValidationError) as text:
         Box(roi="x")
-    except ValidationError as exc:  # pydantic's own messages stay as they are
-        assert describe_validation_error(exc).startswith("roi: Input should be a valid integer")
+    assert describe_validation_error(text.value).startswith("roi: Input should be a valid integer")  # pydantic's own
