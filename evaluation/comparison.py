@@ -101,7 +101,7 @@ def markdown(results: list[ConfigResult]) -> str:
     """The closed-loop table, ours beside the paper's (ours | paper in each cell), then open loop and cost."""
     head = (
         "| configuration | successful laps | lap time (s) | boundary failures | BFS (m) | TBF (s) | DBF (m) "
-        "| distance driven (m) | crashes |"
+        "| distance per run (m) | crashes |"
     )
     lines = [head, "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in results:
@@ -153,8 +153,7 @@ def plots(results: list[ConfigResult], out: Path) -> list[str]:
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     names = [r.config for r in done]
     x = range(len(done))
-    runs = [max(1, r.closedloop.get("runs", 1)) for r in done]
-    ax[0].bar(x, [r.closedloop.get("distance_m", 0) / n for r, n in zip(done, runs, strict=True)], color="tab:blue")
+    ax[0].bar(x, [r.closedloop.get("distance_m", 0) for r in done], color="tab:blue")  # the runs' mean
     ax[0].set_ylabel("distance driven per run (m)")
     ax[0].set_title("ours: how far each model drives (5 runs, ≤ 1 lap)")
     width = 0.4
@@ -173,7 +172,7 @@ def plots(results: list[ConfigResult], out: Path) -> list[str]:
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     for a, key, label in ((ax[0], "ade_m", "open-loop ADE (m)"), (ax[1], "steer_rmse", "open-loop RMSE steering")):
-        pts = [(r.openloop.get(key), r.closedloop.get("distance_m", 0) / max(1, r.closedloop.get("runs", 1)), r.config)
+        pts = [(r.openloop.get(key), r.closedloop.get("distance_m", 0), r.config)
                for r in done if r.openloop.get(key) is not None]  # fmt: skip
         for ol, dist, name in pts:
             a.scatter(ol, dist)
