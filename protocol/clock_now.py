@@ -26,17 +26,36 @@ COARSE_MONOTONIC = sys.platform == "win32" and sys.version_info < (3, 13)
 
 
 class AnchoredClock:
-    """``perf_counter_ns`` shifted once onto ``reference``'s epoch, taken at one of its tick edges."""
+    """``perf_counter_ns`` shifted once onto ``reference``'s epoch, taken at one of its tick edges.
 
-    def __init__(self, reference: Callable[[], int] = time.monotonic_ns, max_wait_s: float = 0.05):
+    The edge is bracketed by two fine reads (before the last read of the old tick, after the first
+    read of the new one); a bracket widened by a preemption (a loaded box: milliseconds) is retried
+    and the narrowest of ``tries`` kept, so the offset is good to the bracket, microseconds.
+    """
+
+    def __init__(
+        self, reference: Callable[[], int] = time.monotonic_ns, max_wait_s: float = 0.05, tries: int = 5,
+        good_ns: int = 100_000,
+    ):  # fmt: skip
         fine = time.perf_counter_ns
-        start = reference()
-        end = fine() + int(max_wait_s * 1e9)
-        ref = start
-        # wait for the reference to tick (≤ one tick, bounded): right after an edge the two agree
-        while ref == start and fine() < end:
-            ref = reference()
-        self.offset_ns = ref - fine()
+        best: tuple[int, int] | None = None  # (bracket width, offset)
+        for _ in range(tries):
+            lo, old = fine(), reference()
+            end = lo + int(max_wait_s * 1e9)
+            while True:  # wait for the reference to tick (≤ one tick, bounded): the edge lies in [lo, hi]
+                before = fine()
+                ref = reference()
+                hi = fine()
+                if ref != old or hi >= end:
+                    break
+                lo = before
+            width, offset = hi - lo, ref - (lo + hi) // 2
+            if best is None or width < best[0]:
+                best = (width, offset)
+            if width <= good_ns:
+                break
+        self.offset_ns = best[1]
+        self.bracket_ns = best[0]
 
     def now_ns(self) -> int:
         return time.perf_counter_ns() + self.offset_ns

@@ -33,13 +33,40 @@ def test_anchored_clock_on_a_coarse_reference_is_fine_and_on_its_epoch():
 
     clk = AnchoredClock(coarse)
     assert _resolution_ns(clk.now_ns) < 1_000_000
-    # anchored at a tick edge: within a few ms of the true monotonic clock, not a tick off
-    for _ in range(5):
-        assert abs(clk.now_ns() - time.monotonic_ns()) < 2_000_000
-        # and never ahead of the coarse clock by a whole tick or behind it
+
+    # anchored at a tick edge: on the true monotonic clock to within the edge's bracket, not a tick off.
+    # Each comparison is bracketed by two monotonic reads and the narrowest of 20 kept, so a preemption
+    # between the reads (2.4 ms once, beside a CI run and a training run) does not count as clock error.
+    def error_ns() -> tuple[int, int]:
+        m0 = time.monotonic_ns()
+        a = clk.now_ns()
+        m1 = time.monotonic_ns()
+        return m1 - m0, a - (m0 + m1) // 2
+
+    width, err = min(error_ns() for _ in range(20))
+    assert abs(err) < 1_000_000 + clk.bracket_ns + width, (err, width, clk.bracket_ns)
+    for _ in range(5):  # never ahead of the coarse clock by a whole tick, or behind it
         d = clk.now_ns() - coarse()
         assert -2_000_000 < d < tick + 2_000_000
         time.sleep(0.01)
+
+
+def test_anchoring_keeps_the_narrowest_bracket():
+    """A reference that stalls (a preemption while anchoring) widens a bracket; a later narrow one is kept."""
+    calls = {"n": 0}
+
+    def stalling() -> int:  # ticks every read; the first try's tick read takes 5 ms, as if preempted
+        calls["n"] += 1
+        if calls["n"] == 2:
+            time.sleep(0.005)
+        return time.monotonic_ns()
+
+    clk = AnchoredClock(stalling, good_ns=1_000_000)
+    assert clk.bracket_ns < 1_000_000 and calls["n"] > 2  # retried, and kept the narrow one
+    m0 = time.monotonic_ns()
+    a = clk.now_ns()
+    m1 = time.monotonic_ns()
+    assert m0 - 1_000_000 <= a <= m1 + 1_000_000
 
 
 def test_now_ns_runs_at_the_wall_clocks_rate():
