@@ -60,8 +60,9 @@ def _training(run: Path) -> tuple[int | None, float | None, float | None]:
         json.loads((run / "config.json").read_text()).get("batch_size", 32) if (run / "config.json").is_file() else 32
     )
     last = rows[-1]
-    seconds = run.with_name(run.name + ".train_seconds")  # the driver's wall time per (resumed) part
-    train_s = sum(float(x) for x in seconds.read_text().split()) if seconds.is_file() else float(last["elapsed_s"])
+    # elapsed_s restarts at each --resume: the run's time is the sum of each part's last value
+    elapsed = [float(r["elapsed_s"]) for r in rows]
+    train_s = sum(a for a, b in zip(elapsed, [*elapsed[1:], 0.0], strict=True) if b < a)
     return int(last["step"]) * int(batch), train_s, float(last["val_loss"])
 
 

@@ -53,11 +53,9 @@ for cfg in $CONFIGS; do
     resume=()
     [ -f "$run/last.pt" ] && resume=(--resume)
     log "$cfg: training ($((EPOCHS * TRAIN_LIMIT)) samples${resume:+, resumed})"
-    start=$(date +%s)
     $D train "$cfg" --data "$DATA/ds" "$DATA/dg1" --out "$run" --epochs "$EPOCHS" --train-limit "$TRAIN_LIMIT" \
       --batch-size 32 --lr 2e-3 --seed 0 --threads "$THREADS" --val-limit 2000 --no-progress "${resume[@]}" \
       > "$run.train.log" 2>&1
-    echo "$(($(date +%s) - start))" >> "$run.train_seconds"  # one line per (resumed) part
     touch "$run/.done"
   fi
   if [ ! -f "$OUT/ol_$cfg/report.json" ]; then

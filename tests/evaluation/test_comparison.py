@@ -34,10 +34,11 @@ SUMMARY = {"runs": 5, "successful_laps": 3, "crashes": 2, "mean_lap_time_s": 84.
 def test_rows_hold_each_step_and_the_paper_beside_ours(tmp_path):
     _fake_run(tmp_path, "bezier", 1250, 32, 5.25, SUMMARY, {"ade_m": 4.5, "fde_m": 9.0})
     _fake_run(tmp_path, "pilotnet", 100, 16, 0.5, None, {"steer_rmse": 0.2, "throttle_rmse": 0.3})
-    (tmp_path / "bezier.train_seconds").write_text("600\n300\n")  # an interrupted run: two parts
+    with (tmp_path / "bezier" / "log.csv").open("a") as log:  # resumed after an interruption: elapsed restarts
+        log.write("2,1250,0.001,8,5.25,,,,,20,150\n")
     got = {r.config: r for r in collect(tmp_path)}
     assert got["bezier"].samples_seen == 1250 * 32 and got["pilotnet"].samples_seen == 100 * 16
-    assert got["bezier"].train_s == 900.0 and got["pilotnet"].train_s == 200.0  # driver's parts, else log
+    assert got["bezier"].train_s == 200.0 + 150.0 and got["pilotnet"].train_s == 200.0  # parts summed
     assert [got[c].status for c in ("bezier", "pilotnet", "cnn_lstm")] == ["done", "driving", "pending"]
     table = markdown(list(got.values())).splitlines()
     row = next(ln for ln in table if ln.startswith("| bezier |"))
@@ -49,7 +50,7 @@ def test_rows_hold_each_step_and_the_paper_beside_ours(tmp_path):
     )
     assert cells[5:9] == ["20.2 \\| 33.6", "900 \\| 1786", "3100", "2"]
     cost = next(ln for ln in table if ln.startswith("| bezier |") and "40,000" in ln)
-    assert "| 15.0 |" in cost and "| 4.50 |" in cost and "| 12.3 |" in cost
+    assert "| 5.8 |" in cost and "| 4.50 |" in cost and "| 12.3 |" in cost
     e2e = next(ln for ln in table if ln.startswith("| pilotnet |") and "0.179 / 0.317" in ln)
     assert "| 0.200 |" in e2e and "| 0.300 |" in e2e
     assert any(ln.startswith("| pilotnet | *driving*") for ln in table)
