@@ -145,6 +145,7 @@ def _run(args: argparse.Namespace) -> int:
         level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr
     )
     from controller.node import ControllerNode, open_session
+    from protocol.session_renewal import RENEWAL_OPEN_MS
     from protocol.zenoh_config import ensure_ready
 
     ensure_ready(settings.zenoh)
@@ -162,7 +163,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(
             f"cannot open the Zenoh session ({settings.zenoh.mode}, connect={settings.zenoh.connect}): {exc}"
         ) from exc
-    node = ControllerNode(settings, session)
+    node = ControllerNode(settings, session, reopen=lambda: open_session(settings, RENEWAL_OPEN_MS))
     try:
         node.start()
         print(
@@ -174,11 +175,11 @@ def _run(args: argparse.Namespace) -> int:
         node.run(stop, args.duration)
     finally:
         node.close()
-        session.close()
     st = node.stats
     print(
         f"deepracing controller: stopped after {st.commands} commands ({st.safe} safe), {st.predictions} predictions, "
         f"{st.telemetry} telemetry messages, {st.bad_messages} malformed, {st.errors} unfollowable"
+        + (f", Zenoh sessions renewed: {st.renewals}" if st.renewals else "")
         + (
             f", {st.telemetry_waits} waited for their frame's telemetry ({st.telemetry_late} in vain)"
             if settings.lockstep

@@ -34,6 +34,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,7 @@ from controller.speed_law import BangBang, PiSpeed, SpeedLaw
 from protocol import keys
 from protocol.clock_offset import RemoteClockOffset
 from protocol.messages import Command, Prediction, Telemetry, Timing
+from protocol.session_renewal import SessionRenewal
 
 log = logging.getLogger("deepracing.controller")
 
@@ -84,14 +86,20 @@ class Stats:
     errors: int = 0
     telemetry_waits: int = 0  # lockstep: predictions that came before their frame's telemetry
     telemetry_late: int = 0  # lockstep: ... and were followed with older telemetry after the wait
+    renewals: int = 0  # Zenoh sessions opened afresh after the link to the router died
 
 
 class ControllerNode:
     """Owns the subscriptions, the fail-safe rules and the control loop of one car."""
 
-    def __init__(self, settings: ControllerSettings, session):
+    def __init__(self, settings: ControllerSettings, session, reopen: Callable[[], object] | None = None):
+        """``session`` is the node's from then on: ``close()`` closes it. ``reopen`` opens another like it: a
+        client's session is replaced through it when its link to the router dies (``SessionRenewal``)."""
         self.s = settings
         self.session = session
+        self._reopen = reopen
+        self._renewal: SessionRenewal | None = None
+        self._generation = 0
         self.params = PursuitParams.from_settings(settings)
         self.rules = FailSafeRules.from_settings(settings)
         self.speed_law = make_speed_law(settings)
@@ -108,33 +116,71 @@ class ControllerNode:
         self._threads: list[threading.Thread] = []
         self._entities: list[object] = []
         self._pub = None
+        self._pub_lock = threading.Lock()  # a renewal swaps the publisher under the control loop
         self._sequence = 0
         self._controller_ms: deque[float] = deque(maxlen=2000)  # first command of each frame only
         self._last_frame: int | None = None
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        self._entities, self._threads = self._declare(self.session, self._generation)
+        if self._reopen is not None and self.s.zenoh.effective_mode == "client":
+            self._renewal = SessionRenewal(self.session, self._reopen, self._renewed)
+            self._renewal.start()
+
+    def _declare(self, session, generation: int) -> tuple[list[object], list[threading.Thread]]:
+        """Publisher, subscriptions and liveliness token of this car on ``session``, with their reader threads."""
         import zenoh
 
         car = self.s.car
-        self._pub = self.session.declare_publisher(keys.command(car), express=True)
-        pred_sub = self.session.declare_subscriber(keys.prediction(car), zenoh.handlers.RingChannel(1))
-        tel_sub = self.session.declare_subscriber(keys.telemetry(car), zenoh.handlers.RingChannel(1))
-        live_sub = self.session.liveliness().declare_subscriber(
-            keys.alive_pattern("server"), self._on_server_liveliness, history=True
+        pub = session.declare_publisher(keys.command(car), express=True)
+        pred_sub = session.declare_subscriber(keys.prediction(car), zenoh.handlers.RingChannel(1))
+        tel_sub = session.declare_subscriber(keys.telemetry(car), zenoh.handlers.RingChannel(1))
+        live_sub = session.liveliness().declare_subscriber(
+            keys.alive_pattern("server"), lambda sample: self._on_server_liveliness(sample, generation), history=True
         )
-        token = self.session.liveliness().declare_token(keys.alive("controller", car))
-        self._entities = [token, live_sub, pred_sub, tel_sub, self._pub]
+        token = session.liveliness().declare_token(keys.alive("controller", car))
+        threads = []
         for name, handler, fn in (
             ("predictions", pred_sub.handler, self._on_prediction),
             ("telemetry", tel_sub.handler, self._on_telemetry),
         ):
             th = threading.Thread(target=self._read, args=(handler, fn), name=f"deepracing-ctl-{name}", daemon=True)
             th.start()
-            self._threads.append(th)
+            threads.append(th)
+        with self._pub_lock:
+            self._pub = pub
+        return [token, live_sub, pred_sub, tel_sub, pub], threads
+
+    def _renewed(self, session) -> None:
+        """The link to the router died and ``session`` replaces the old one: declare everything there.
+
+        The old session's liveliness subscriber may still report its servers gone as it closes; the
+        generation check ignores it, and the new subscriber's history lists the servers alive now."""
+        old_entities, old_threads = self._entities, self._threads
+        with self._lock:
+            self._generation += 1
+            self._servers.clear()
+            self._pred = None  # never follow a prediction from before the loss
+            generation = self._generation
+        self.session = session
+        self._entities, self._threads = self._declare(session, generation)
+        self.stats.renewals += 1
+        self._wake.set()
+        *others, old_pub = old_entities
+        with self._pub_lock, contextlib.suppress(Exception):  # no put is on its way through it now
+            old_pub.undeclare()
+        for ent in reversed(others):
+            with contextlib.suppress(Exception):
+                ent.undeclare()
+        for th in old_threads:
+            th.join(timeout=1)
 
     def close(self) -> None:
-        """Send a last safe command, then undeclare everything (the reader threads end with their channels)."""
+        """Send a last safe command, undeclare everything (the reader threads end with their channels), and
+        close the session this node runs on last (after a renewal, not the one it was given)."""
+        if self._renewal is not None:
+            self._renewal.stop()
         with contextlib.suppress(Exception):
             self._publish(self._safe("controller stopping"))
         for ent in reversed(self._entities):
@@ -143,6 +189,8 @@ class ControllerNode:
         for th in self._threads:
             th.join(timeout=2)
         self._entities.clear()
+        with contextlib.suppress(Exception):
+            self.session.close()
 
     # ------------------------------------------------------------ inputs
     @staticmethod
@@ -196,11 +244,13 @@ class ControllerNode:
         if self.s.lockstep:  # a prediction may be waiting for exactly this frame's telemetry
             self._wake.set()
 
-    def _on_server_liveliness(self, sample) -> None:
+    def _on_server_liveliness(self, sample, generation: int) -> None:
         import zenoh
 
         key = str(sample.key_expr)
         with self._lock:
+            if generation != self._generation:
+                return  # from a session already replaced
             if sample.kind == zenoh.SampleKind.PUT:
                 self._servers.add(key)
                 log.info("server alive: %s", key)
@@ -378,7 +428,8 @@ class ControllerNode:
                 )
             if here is not None:
                 cmd.timing.total_ms = (cmd.publish_time_ns - here) / 1e6
-        self._pub.put(cmd.to_bytes())
+        with self._pub_lock:
+            self._pub.put(cmd.to_bytes())
         self.stats.commands += 1
         if cmd.safe:
             self.stats.safe += 1
@@ -426,7 +477,7 @@ def _telemetry_of_frame(pred: Prediction, tel: Telemetry | None, tolerance_s: fl
     return tel is not None and tel.session_time >= pred.session_time - tolerance_s
 
 
-def open_session(settings: ControllerSettings):
+def open_session(settings: ControllerSettings, connect_timeout_ms: int | None = None):
     import zenoh
 
-    return zenoh.open(zenoh.Config.from_json5(settings.zenoh.to_json5()))
+    return zenoh.open(zenoh.Config.from_json5(settings.zenoh.to_json5(connect_timeout_ms)))

@@ -205,7 +205,9 @@ class ZenohSettings(BaseModel):
             return "client"
         return self.mode
 
-    def to_json5(self) -> str:
+    def to_json5(self, connect_timeout_ms: int | None = None) -> str:
+        """The Zenoh config; ``connect_timeout_ms`` overrides how long opening waits for the endpoints
+        (a session renewal retries on its own, and must not block a shutdown for ``HUB_WAIT_MS``)."""
         cfg: dict = {
             "mode": self.effective_mode,
             "scouting": {"multicast": {"enabled": self.multicast_scouting}},
@@ -215,6 +217,8 @@ class ZenohSettings(BaseModel):
             timeout = self.connect_timeout_ms
             if self.mode == "peer" and self.effective_mode == "client" and timeout != -1:
                 timeout = max(timeout, HUB_WAIT_MS)
+            if connect_timeout_ms is not None:
+                timeout = connect_timeout_ms
             cfg["connect"] = {"endpoints": self.connect, "timeout_ms": timeout}
             # keep retrying a lost peer quickly so a restarted server is found again
             cfg["connect"]["retry"] = {

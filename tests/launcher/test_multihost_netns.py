@@ -55,9 +55,9 @@ CUT_S = 3.0
 STALE_MS = "250"
 # Issue 14's target: driving within 0.5 s of a restored link; the bounds leave a loaded, shared 2-core box
 # room. Server link: 0.15-0.26 s measured (1.6 s with Zenoh's default 10 s lease, which this bound
-# catches). Controller link: 0.07-0.4 s typically, up to 1.04 s: the router ends the controller's dead
-# session only once the link is back (docs/deployment.md, "Tested across network namespaces").
-RECOVERY_TARGET_S, SERVER_BOUND_S, CONTROLLER_BOUND_S = 0.5, 1.0, 2.0
+# catches). Controller link: 0.06-0.21 s since it renews its Zenoh session on a lost link (0.63-1.30 s in
+# 5 of 11 runs before: its reconnect joined the router's dying session; protocol/session_renewal.py).
+RECOVERY_TARGET_S, SERVER_BOUND_S, CONTROLLER_BOUND_S = 0.5, 1.0, 1.0
 
 
 class JoyLog:
