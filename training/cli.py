@@ -111,6 +111,12 @@ def register(subparsers) -> None:
     p.add_argument("--dropout", type=unit_float, default=0.0, help="dropout before the heads, below 1 (default 0)")
     p.add_argument("--model-id", default=None, help="model id stored in the checkpoint (default the configuration)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument(
+        "--checkpoint-minutes",
+        type=nonneg_float,
+        default=10.0,
+        help="also save OUT/last.pt this often within an epoch, for --resume (default 10; 0: at epoch ends only)",
+    )
     p.add_argument("--init", type=Path, default=None, help="fine-tune from this checkpoint's weights (fresh schedule)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
@@ -200,7 +206,7 @@ def _train(args) -> int:
         batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay, optimizer=args.optimizer,
         schedule=args.schedule, bf16=args.bf16, device=args.device, threads=args.threads, seed=args.seed,
         mirror=args.mirror, jitter=args.jitter, max_steps=args.max_steps, train_limit=args.train_limit,
-        val_limit=args.val_limit, resume=args.resume, order=args.order, hidden_size=args.hidden_size,
+        val_limit=args.val_limit, resume=args.resume, checkpoint_minutes=args.checkpoint_minutes, order=args.order, hidden_size=args.hidden_size,
         extra_calls=args.extra_calls, conv3d_width=args.conv3d_width, num_waypoints=args.num_waypoints,
         dropout=args.dropout, model_id=args.model_id, init=args.init, progress=not args.no_progress,
         command=shlex.join(["deepracing", *sys.argv[1:]]),

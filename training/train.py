@@ -58,6 +58,9 @@ class TrainConfig(BaseModel):
     train_limit: int = Field(default=0, ge=0, description="use at most this many training windows per epoch")
     val_limit: int = Field(default=2000, ge=0, description="validate on at most this many windows (0 = all)")
     resume: bool = False
+    checkpoint_minutes: float = Field(
+        default=10.0, ge=0, description="also save last.pt this often within an epoch (0: at epoch ends only)"
+    )
     init: Path | None = Field(default=None, description="start from these weights (and their metadata), fresh schedule")
     order: int | None = Field(default=None, ge=1, description="Bézier order (default the metadata's)")
     hidden_size: int | None = Field(default=None, ge=1)
@@ -348,10 +351,14 @@ def train(cfg: TrainConfig) -> dict:
     else:
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
     start_epoch, step, best = 0, 0, math.inf
+    mid_epoch: dict | None = None  # where an interrupted epoch stood: its order, batches done, running loss
     if state:
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         start_epoch, step, best = int(state["epoch"]) + 1, int(state["step"]), float(state["best_val"])
+        mid_epoch = state.get("mid_epoch")
+        if mid_epoch is not None:
+            start_epoch = int(state["epoch"])
 
     recipe = {
         "recipe": f"{cfg.optimizer} lr={cfg.lr} {cfg.schedule} bs={cfg.batch_size} bf16={cfg.bf16}",
@@ -373,11 +380,13 @@ def train(cfg: TrainConfig) -> dict:
               "samples_per_s", "elapsed_s"]  # fmt: skip
     writer = None
     if is_main:
-        new = not (cfg.resume and log_path.is_file())
+        # a run killed before its first row left the header alone (or nothing): start the file over
+        new = not (cfg.resume and log_path.is_file() and len(log_path.read_text().splitlines()) > 1)
         fh = log_path.open("a" if not new else "w", newline="")
         writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
         if new:
             writer.writeheader()
+            fh.flush()
     tb = None
     if is_main:
         try:
@@ -393,8 +402,11 @@ def train(cfg: TrainConfig) -> dict:
         from tqdm import tqdm
 
         progress = tqdm(total=total_steps, initial=step, desc=f"train {cfg.model}", unit="step", dynamic_ncols=True)
-    t0 = time.perf_counter()
-    seen = 0
+    # elapsed_s and the throughput count the whole run, the parts before a --resume included
+    t0 = time.perf_counter() - float(state.get("elapsed_s", 0.0))
+    seen = int(state.get("samples_seen", 0))
+    checkpoint_every_s = cfg.checkpoint_minutes * 60.0
+    last_save = time.perf_counter()
     history: list[dict] = []
     step_losses: list[float] = []
     mirror_gen = torch.Generator().manual_seed(cfg.seed + 1000 + rank)
@@ -413,7 +425,10 @@ def train(cfg: TrainConfig) -> dict:
             order = torch.randperm(len(starts), generator=sampler_gen).numpy()
         order = order[: math.ceil(per_epoch / world / run)]
         running, nb = 0.0, 0
-        for np_batch in _Batches(ds, starts, order, runs_per_batch, c, run):
+        if mid_epoch is not None and epoch == start_epoch:
+            order = np.asarray(mid_epoch["order"], dtype=np.int64)
+            running, nb = float(mid_epoch["running"]), int(mid_epoch["nb"])
+        for np_batch in _Batches(ds, starts, order[nb * runs_per_batch :], runs_per_batch, c, run):
             if step >= total_steps:
                 break
             batch = _to_tensors(np_batch, device)
@@ -440,6 +455,13 @@ def train(cfg: TrainConfig) -> dict:
             if progress is not None:
                 progress.update(1)
                 progress.set_postfix(loss=f"{running / nb:.4f}", ep=epoch)
+            if checkpoint_every_s and time.perf_counter() - last_save >= checkpoint_every_s and world == 1:
+                # an interruption loses at most checkpoint_minutes (a 3D epoch is an hour on a 2-core CPU);
+                # nb batches of this epoch's order are done
+                save_checkpoint(last_path, model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
+                                epoch=epoch, step=step, best_val=best, elapsed_s=time.perf_counter() - t0,
+                                samples_seen=seen, mid_epoch={"order": order.tolist(), "running": running, "nb": nb})  # fmt: skip
+                last_save = time.perf_counter()
         elapsed = time.perf_counter() - t0
         row = {"epoch": epoch, "step": step, "lr": sched.get_last_lr()[0], "train_loss": running / max(nb, 1),
                "samples_per_s": seen * world / max(elapsed, 1e-9), "elapsed_s": elapsed}  # fmt: skip
@@ -458,7 +480,8 @@ def train(cfg: TrainConfig) -> dict:
                 best = score
                 save_checkpoint(best_path, model, epoch=epoch, step=step, val=score)
             save_checkpoint(last_path, model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-                            epoch=epoch, step=step, best_val=best)  # fmt: skip
+                            epoch=epoch, step=step, best_val=best, elapsed_s=elapsed, samples_seen=seen)  # fmt: skip
+            last_save = time.perf_counter()
             if progress is not None:
                 progress.write(
                     f"epoch {epoch}: train {row['train_loss']:.4f} val {row.get('val_loss', float('nan')):.4f} "

@@ -130,3 +130,57 @@ def test_run_forward_equals_window_forward(tiny, name):
         x_runs = augment.to_model_input(torch.from_numpy(rb["frames"]), model.input_mean, model.input_std)
         x_win = augment.to_model_input(torch.from_numpy(wb["frames"]), model.input_mean, model.input_std)
         torch.testing.assert_close(RunForward(model, run)(x_runs), model(x_win), rtol=1e-4, atol=1e-4)
+
+
+def test_a_run_killed_mid_epoch_resumes_where_it_stood(tiny, tmp_path):
+    """A real process killed (SIGKILL) after a mid-epoch checkpoint; --resume ends with the weights of a run
+    never interrupted (no random augmentation, one thread), and the log counts the whole run's time."""
+    import signal
+    import subprocess
+    import time
+
+    from tests.launcher.cli_helpers import CLI
+    from tests.net_helpers import wait_for
+
+    def argv(out, *extra):
+        return [*CLI, "train", "bezier_no3d", "--data", str(tiny), "--out", str(out), "--epochs", "1",
+                "--batch-size", "4", "--train-limit", "64", "--val-limit", "8", "--mirror", "0", "--jitter", "0",
+                "--threads", "1", "--no-progress", *extra]  # fmt: skip
+
+    ref = subprocess.run(
+        argv(tmp_path / "ref", "--checkpoint-minutes", "0"), capture_output=True, text=True, timeout=300
+    )
+    assert ref.returncode == 0, ref.stderr
+    out = tmp_path / "cut"
+    proc = subprocess.Popen(
+        argv(out, "--checkpoint-minutes", "0.0001"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+
+    def mid_epoch_nb() -> int:
+        try:
+            state = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+        except (FileNotFoundError, EOFError, RuntimeError):
+            return 0
+        return int((state.get("mid_epoch") or {}).get("nb", 0))
+
+    try:
+        assert wait_for(lambda: mid_epoch_nb() >= 3 or proc.poll() is not None, 120, every_s=0.02)
+        assert proc.poll() is None, "the run ended before it could be cut"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    cut_at = mid_epoch_nb()
+    assert 3 <= cut_at < 16
+    time.sleep(0.1)
+    resumed = subprocess.run(argv(out, "--resume"), capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    a = torch.load(tmp_path / "ref" / "last.pt", map_location="cpu", weights_only=False)
+    b = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    assert a["step"] == b["step"] == 16 and "mid_epoch" not in b
+    for k, v in a["state_dict"].items():
+        torch.testing.assert_close(b["state_dict"][k], v, rtol=1e-4, atol=1e-6, msg=f"{k} after resuming at {cut_at}")
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [0]
+    assert float(rows[0]["elapsed_s"]) >= float(b["elapsed_s"]) - 1e-6 > 0
