@@ -10,7 +10,7 @@ time, values) on the same monotonic clock as every message's stamps.
 
 One fleet for the module: the loop drives while rogues (no certificate; car B's controller and
 agent certificates) try every attack of issue 14; the server's cable is pulled for 3 s, then the
-controller's; (slow) the server is killed and restarted. Printed: link RTT, frame → command applied
+controller's; then the server is killed and restarted. Printed: link RTT, frame → command applied
 p50/p99, each restore → first fresh command applied, and each attack's result. With RUST_LOG set,
 the roles also write Zenoh's own log (netns_helpers.Lab.deepracing).
 """
@@ -362,7 +362,6 @@ def test_driving_resumes_after_the_server_and_controller_links_return(fleet):
     assert ctl_rec < CONTROLLER_BOUND_S, ctl_rec
 
 
-@pytest.mark.slow
 def test_a_killed_server_is_replaced_by_a_restarted_one(fleet):
     from protocol import keys
 
