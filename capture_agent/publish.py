@@ -1,5 +1,9 @@
 """The agent's Zenoh side: frames, telemetry and raw datagrams out, commands in, a liveliness token.
 
+A client of a router (the game host on its own machine) opens a fresh session when its link dies and
+declares all of it again there (``protocol.session_renewal``: Zenoh's own reconnect joins the
+router's dying session, and driving came back only ≈ 1 s after the network did).
+
 Frames go out with congestion control DROP and ``express`` (no batching): a slow or absent
 consumer makes Zenoh drop a frame instead of blocking the capture loop. Telemetry and raw
 datagrams use DROP too — the recording, not the network, is the lossless copy.
@@ -15,6 +19,7 @@ from collections.abc import Callable
 from protocol import keys
 from protocol.clock_now import now_ns
 from protocol.messages import Command, Telemetry
+from protocol.session_renewal import RENEWAL_OPEN_MS, SessionRenewal
 from protocol.zenoh_config import ZenohSettings
 
 _TS = struct.Struct("<Q")
@@ -37,35 +42,59 @@ class AgentPublisher:
             raise UsageError(
                 f"cannot open the Zenoh session ({settings.mode}, connect={settings.connect}): {exc}"
             ) from None
-        fast = {"congestion_control": zenoh.CongestionControl.DROP, "express": True}
-        self._frame = self.session.declare_publisher(keys.frame(car), priority=zenoh.Priority.INTERACTIVE_HIGH, **fast)
-        self._tel = self.session.declare_publisher(
-            keys.telemetry(car), priority=zenoh.Priority.INTERACTIVE_HIGH, **fast
-        )
-        self._raw = self.session.declare_publisher(keys.telemetry_raw(car), priority=zenoh.Priority.DATA, **fast)
-        self._token = self.session.liveliness().declare_token(keys.alive("agent", car))
+        self._handlers: list[Callable] = []  # command handlers, declared again on a renewed session
         self._subs: list = []
-        self._lock = threading.Lock()  # zenoh publishers are thread-safe; this guards counters only
+        self._lock = threading.Lock()  # a renewal swaps the publishers under the capture threads
+        self._declare(self.session)
         self.frames = self.telemetry_count = self.raw_count = 0
         self.errors = 0
+        self.renewal: SessionRenewal | None = None
+        if self._own_session and settings.effective_mode == "client":
+            config = zenoh.Config.from_json5(settings.to_json5(RENEWAL_OPEN_MS))
+            self.renewal = SessionRenewal(self.session, lambda: zenoh.open(config), self._renewed)
+            self.renewal.start()
+
+    def _declare(self, session) -> None:
+        zenoh, car = self._zenoh, self.car
+        fast = {"congestion_control": zenoh.CongestionControl.DROP, "express": True}
+        frame = session.declare_publisher(keys.frame(car), priority=zenoh.Priority.INTERACTIVE_HIGH, **fast)
+        tel = session.declare_publisher(keys.telemetry(car), priority=zenoh.Priority.INTERACTIVE_HIGH, **fast)
+        raw = session.declare_publisher(keys.telemetry_raw(car), priority=zenoh.Priority.DATA, **fast)
+        token = session.liveliness().declare_token(keys.alive("agent", car))
+        subs = [session.declare_subscriber(keys.command(car), h) for h in self._handlers]
+        with self._lock:
+            self.session, self._frame, self._tel, self._raw, self._token = session, frame, tel, raw, token
+            self._subs = subs
+
+    def _renewed(self, session) -> None:
+        """Declare everything on the fresh session, then undeclare the old entities (no put is using them)."""
+        with self._lock:
+            old = [self._token, self._frame, self._tel, self._raw, *self._subs]
+        self._declare(session)
+        for ent in old:
+            with contextlib.suppress(Exception):
+                ent.undeclare()
 
     def frame_payload(self, payload: bytes) -> None:
         """Put a frame already encoded (``protocol.frame_codec``: ``encode_frame`` or a ``FramePacker``)."""
-        self._frame.put(payload)
+        with self._lock:
+            self._frame.put(payload)
         self.frames += 1
 
     def telemetry(self, t: Telemetry) -> None:
         """The player car on keys.telemetry(car); other cars (``<car>-<index>``) on their own keys."""
-        if t.car_id == self.car:
-            self._tel.put(t.to_bytes())
-        else:
-            self.session.put(
-                keys.telemetry(t.car_id), t.to_bytes(), congestion_control=self._zenoh.CongestionControl.DROP
-            )
+        with self._lock:
+            if t.car_id == self.car:
+                self._tel.put(t.to_bytes())
+            else:
+                self.session.put(
+                    keys.telemetry(t.car_id), t.to_bytes(), congestion_control=self._zenoh.CongestionControl.DROP
+                )
         self.telemetry_count += 1
 
     def raw(self, receive_time_ns: int, payload: bytes) -> None:
-        self._raw.put(_TS.pack(receive_time_ns) + payload)
+        with self._lock:
+            self._raw.put(_TS.pack(receive_time_ns) + payload)
         self.raw_count += 1
 
     def frame_subscribers(self) -> bool:
@@ -88,14 +117,17 @@ class AgentPublisher:
                 return
             callback(cmd, t)
 
-        self._subs.append(self.session.declare_subscriber(keys.command(self.car), _handle))
+        sub = self.session.declare_subscriber(keys.command(self.car), _handle)
+        with self._lock:
+            self._handlers.append(_handle)
+            self._subs.append(sub)
 
     def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-        self._subs.clear()
-        for ent in (self._token, self._frame, self._tel, self._raw):
+        if self.renewal is not None:
+            self.renewal.stop()
+        for ent in (*self._subs, self._token, self._frame, self._tel, self._raw):
             with contextlib.suppress(Exception):  # already closed with the session
                 ent.undeclare()
+        self._subs.clear()
         if self._own_session:
             self.session.close()

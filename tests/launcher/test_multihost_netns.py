@@ -10,7 +10,7 @@ time, values) on the same monotonic clock as every message's stamps.
 
 One fleet for the module: the loop drives while rogues (no certificate; car B's controller and
 agent certificates) try every attack of issue 14; the server's cable is pulled for 3 s, then the
-controller's; then the server is killed and restarted. Printed: link RTT, frame → command applied
+controller's, then the game host's; then the server is killed and restarted. Printed: link RTT, frame → command applied
 p50/p99, each restore → first fresh command applied, and each attack's result. With RUST_LOG set,
 the roles also write Zenoh's own log (netns_helpers.Lab.deepracing).
 """
@@ -53,11 +53,12 @@ CUT_S = 3.0
 # their frame, and with 100 ms the car sat braked for seconds at a time, which would time the CPU,
 # not the network. The agent's own limit (500 ms, its default) still guards what is applied.
 STALE_MS = "250"
-# Issue 14's target: driving within 0.5 s of a restored link; the bounds leave a loaded, shared 2-core box
-# room. Server link: 0.15-0.26 s measured (1.6 s with Zenoh's default 10 s lease, which this bound
-# catches). Controller link: 0.06-0.21 s since it renews its Zenoh session on a lost link (0.63-1.30 s in
-# 5 of 11 runs before: its reconnect joined the router's dying session; protocol/session_renewal.py).
-RECOVERY_TARGET_S, SERVER_BOUND_S, CONTROLLER_BOUND_S = 0.5, 1.0, 1.0
+# Issue 14's target: driving within 0.5 s of a restored link; the bound leaves a loaded, shared 2-core box
+# room. Server link: 0.11-0.37 s measured (1.6 s with Zenoh's default 10 s lease, which this bound catches).
+# Controller and game host links: 0.06-0.30 s and 0.15-0.23 s since both renew their Zenoh session on a
+# lost link (before: 0.63-1.30 s in 5 of 11 runs, and 1.00-1.04 s in 3 of 3: Zenoh's reconnect joined the
+# router's dying session; protocol/session_renewal.py).
+RECOVERY_TARGET_S, LINK_BOUND_S = 0.5, 1.0
 
 
 class JoyLog:
@@ -329,13 +330,16 @@ def test_the_loop_drives_across_namespaces_and_every_attack_is_refused(fleet):
     assert during > 0.3 * before, (before, during)
 
 
-def test_driving_resumes_after_the_server_and_controller_links_return(fleet):
+def test_driving_resumes_after_each_link_returns(fleet):
     f = fleet
     t_srv_down, t_srv_up = _cut(f.lab, "gpu", CUT_S)
     _wait(lambda: f.applied(t_srv_up), 30, "driving after the server's link", *f.running())
     time.sleep(1.0)
     t_ctl_down, t_ctl_up = _cut(f.lab, "ctl", CUT_S)
     _wait(lambda: f.applied(t_ctl_up), 30, "driving after the controller's link", *f.running())
+    time.sleep(1.0)
+    t_game_down, t_game_up = _cut(f.lab, "game", CUT_S)
+    _wait(lambda: f.applied(t_game_up), 30, "driving after the game host's link", *f.running())
     time.sleep(0.5)
     cmds, applied = f.cmds(), f.applied(f.t_ready)
 
@@ -348,18 +352,20 @@ def test_driving_resumes_after_the_server_and_controller_links_return(fleet):
 
     srv_rec, srv_safe = recovery(t_srv_down, t_srv_up)
     ctl_rec, ctl_safe = recovery(t_ctl_down, t_ctl_up)
+    game_rec, game_safe = recovery(t_game_down, t_game_up)
     ages_ms = [(w - c["cap"]) / 1e6 for w, c in applied]
     print(
         f"\nserver link cut {CUT_S:.0f} s: safe after {srv_safe:.0f} ms, first fresh command applied {srv_rec:.3f} s "
         f"after the link came back\ncontroller link cut {CUT_S:.0f} s: safe after {ctl_safe:.0f} ms, first fresh "
         f"command applied {ctl_rec:.3f} s after the link came back (target {RECOVERY_TARGET_S} s)\n"
+        f"game host link cut {CUT_S:.0f} s: safe after {game_safe:.0f} ms, first fresh command applied {game_rec:.3f} s "
+        "after the link came back\n"
         f"{len(applied)} commands applied so far, the oldest {max(ages_ms):.0f} ms after its frame (limit {MAX_AGE_MS:.0f})"
     )
     stale = [a for a in ages_ms if a > MAX_AGE_MS + 10.0]
     assert not stale, f"commands applied older than {MAX_AGE_MS} ms: {stale[:10]}"
-    assert srv_safe < 1000 and ctl_safe < 1000, (srv_safe, ctl_safe)
-    assert srv_rec < SERVER_BOUND_S, srv_rec
-    assert ctl_rec < CONTROLLER_BOUND_S, ctl_rec
+    assert max(srv_safe, ctl_safe, game_safe) < 1000, (srv_safe, ctl_safe, game_safe)
+    assert max(srv_rec, ctl_rec, game_rec) < LINK_BOUND_S, (srv_rec, ctl_rec, game_rec)
 
 
 def test_a_killed_server_is_replaced_by_a_restarted_one(fleet):
