@@ -74,10 +74,8 @@ class _DelayedScreen:
     def write(self, image: np.ndarray, t: float) -> None:
         import queue
 
-        try:
+        with contextlib.suppress(queue.Full):  # the writer fell 64 frames behind: drop rather than stall the loop
             self._queue.put_nowait((time.monotonic() + self.delay_s, image.copy(), t))
-        except queue.Full:  # the writer fell 64 frames behind: drop rather than stall the loop
-            pass
 
     def _run(self) -> None:
         while (item := self._queue.get()) is not None:
