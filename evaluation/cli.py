@@ -60,6 +60,11 @@ def register(subparsers) -> None:
         "--threads", type=nonneg_int, default=1, help="torch threads (1: a batch-1 model gains little from more, and a "
         "busy machine makes multi-threaded ops stall)"
     )  # fmt: skip
+    p.add_argument(
+        "--until-failure", action="store_true",
+        help="longevity (the paper's test): end each run at its first boundary failure and report the laps before "
+        "it; with e.g. --laps 100 --max-seconds 10000",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_closedloop)
 
@@ -95,7 +100,7 @@ def _closedloop(args) -> int:
         checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, gamma_s=args.gamma, speed_scale=args.speed_scale, out=args.out, seed=args.seed,
         min_lookahead_m=args.min_lookahead, speed_law=args.speed_law, threads=args.threads,
-        looks=args.looks, look_seed=args.look_seed, progress=not args.no_progress,
+        looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure, progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))

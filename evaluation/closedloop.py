@@ -7,7 +7,9 @@ rear axle, bang-bang or PI speed law on the curve's velocity at the lookahead po
 waypoints are fitted with a Bézier curve first); end-to-end outputs are applied directly. Metrics come from
 simulator.metrics (laps, lap time, boundary failures, BFS, TBF, DBF, distance to the racing line).
 A run ends after ``laps`` laps, ``max_seconds``, or when the car is more than ``crash_m`` outside
-the track (a crash: the run did not finish).
+the track (a crash: the run did not finish). ``until_failure`` is the paper's longevity test: a run
+also ends at its first boundary failure, and ``laps_before_failure`` counts the laps it completed
+before it (give many ``laps`` and a ``max_seconds`` to match).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class ClosedLoopConfig(BaseModel):
     speed_scale: float = Field(default=1.0, gt=0)
     speed_law: Literal["bangbang", "pi"] = "bangbang"
     crash_m: float = 8.0
+    until_failure: bool = Field(default=False, description="end each run at its first boundary failure (longevity)")
     out: Path = Path("runs/eval-closedloop")
     seed: int = 0
     looks: Literal["plain", "varied"] = Field(default="plain", description="the renderer's look (simulator.looks)")
@@ -121,6 +124,7 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     cmd = (0.0, 0.0, 0.0)
     steps = round(cfg.max_seconds * cfg.sim_rate)
     crashed = False
+    failed_at = None
     outside_since = None
     model_ms: list[float] = []
     trace = []
@@ -141,6 +145,9 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
             trace.append((st.time, float(st.position[0]), float(st.position[2]), st.speed, *cmd))
         if bar is not None:
             bar.update(1)
+        if cfg.until_failure and outside > 0.0:
+            failed_at = st.time
+            break
         if outside is not None and outside > cfg.crash_m:
             outside_since = st.time if outside_since is None else outside_since
             if st.time - outside_since > 0.5:
@@ -154,6 +161,8 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     summary.update(
         run=run, crashed=crashed, sim_time_s=st.time, model_ms_p50=float(np.median(model_ms)) if model_ms else None
     )
+    if cfg.until_failure:
+        summary.update(failed_at_s=failed_at, laps_before_failure=int(summary["laps_completed"]))
     return {"summary": summary, "laps": [lap.to_dict() for lap in metrics.laps()], "trace": trace}
 
 
@@ -201,6 +210,15 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
                 "model_ms_p50",
             )
         },
+        **(
+            {
+                "until_failure": True,
+                "laps_before_failure": mean("laps_before_failure"),
+                "runs_without_failure": int(sum(s["failed_at_s"] is None for s in sums)),
+            }
+            if cfg.until_failure
+            else {}
+        ),
     }
     report = {"summary": summary, "runs": runs, "config": json.loads(cfg.model_dump_json())}
     cfg.out.mkdir(parents=True, exist_ok=True)

@@ -202,3 +202,28 @@ def test_closedloop_drives_in_the_look_it_is_given(tmp_path):
     plain, varied = trace(), trace(looks="varied", look_seed=3)
     assert plain.shape == varied.shape and np.abs(plain - varied).max() > 1e-4
     np.testing.assert_array_equal(trace(looks="varied", look_seed=3), varied)
+
+
+def test_longevity_ends_each_run_at_its_first_boundary_failure(tmp_path):
+    """Straight ahead at 50 m/s leaves the built-in circuit where its kilometre-long start straight ends:
+    with until_failure the run stops at the first sample outside, with no lap before it; without, it goes on."""
+    v_target, horizon, n = 50.0, 1.4, 7
+    cp = np.stack([np.arange(n + 1) * v_target * horizon / n, np.zeros(n + 1)], axis=1)
+    md = default_metadata("bezier_no3d", hidden_size=16, horizon_s=horizon, extra={"output_scale": SCALE})
+    ckpt = tmp_path / "straight.pt"
+    save_checkpoint(ckpt, constant_model(md, cp))
+    base = dict(
+        checkpoint=ckpt, max_seconds=45.0, laps=100, frame_rate=5.0, progress=False
+    )  # a constant model: few frames
+    longevity = evaluate_closedloop(ClosedLoopConfig(**base, until_failure=True, out=tmp_path / "lon"))
+    plain = evaluate_closedloop(ClosedLoopConfig(**base, out=tmp_path / "plain"))
+    s, run = longevity["summary"], longevity["runs"][0]["summary"]
+    assert s["until_failure"] and s["laps_before_failure"] == 0 and s["runs_without_failure"] == 0
+    assert run["failed_at_s"] == pytest.approx(run["sim_time_s"]) and 10.0 < run["failed_at_s"] < 45.0
+    assert s["boundary_failures"] == 1 and s["crashes"] == 0
+    assert 0 < s["bfs_m"] < 0.5  # stopped on the excursion's first sample, just over the limit
+    # the same drive without the longevity stop goes on past that moment
+    assert plain["runs"][0]["summary"]["sim_time_s"] > run["failed_at_s"] + 0.1
+    assert "laps_before_failure" not in plain["summary"]
+    report = json.loads((tmp_path / "lon" / "report.json").read_text())
+    assert report["config"]["until_failure"] is True
