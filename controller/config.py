@@ -11,6 +11,7 @@ from typing import Any, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
 from protocol import keys
 from protocol.settings import LayeredSettings
 from protocol.zenoh_config import ZenohSettings
@@ -24,7 +25,7 @@ class ControllerSettings(LayeredSettings):
     car: str = Field(default="0", description="car id: subscribes deepracing/v1/<car>/{prediction,telemetry}")
     # --- pure pursuit
     wheelbase_m: float = Field(default=3.6, gt=0, description="distance between the axles (L in the paper)")
-    gamma: float = Field(default=0.3, gt=0, description="lookahead = gamma · speed (s)")
+    gamma: float = Field(default=DEFAULT_GAMMA_S, gt=0, description="lookahead = gamma · speed (s)")
     min_lookahead_m: float = Field(default=6.0, gt=0, description="lookahead floor, so a slow car does not weave")
     max_lookahead_m: float = Field(default=80.0, gt=0)
     rear_axle_offset_m: float = Field(
@@ -39,7 +40,7 @@ class ControllerSettings(LayeredSettings):
     speed_law: Literal["bangbang", "pi"] = Field(
         default="bangbang", description="bangbang: the paper's full throttle / full brake; pi: PI + feed-forward"
     )
-    speed_scale: float = Field(default=1.0, gt=0, description="multiplies the curve's reference speed")
+    speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0, description="multiplies the curve's reference speed")
     traction_cap: bool = Field(default=True, description="cap throttle by the grip cornering leaves")
     lateral_grip_mps2: float = Field(default=14.2, gt=0, description="lateral acceleration limit at rest")
     lateral_grip_per_v2: float = Field(default=0.0049, ge=0, description="limit growth with downforce, per (m/s)²")

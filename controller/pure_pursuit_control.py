@@ -21,16 +21,25 @@ from controller.ego_motion import dead_reckon
 from controller.speed_law import SpeedLaw
 from protocol import bezier, pure_pursuit
 
+# The lookahead γ (s): tuned for the shipped model on the built-in circuit (2 laps each, 2026-12-17):
+# γ 0.3 → 1 boundary failure a lap in the hairpin, BFS 0.20 m, 84.2 s; 0.4 → none, 82.0 s; 0.5 → none,
+# 80.6 s; 0.6 → none, 79.6 s; 0.7 → none, 78.6 s. On the held-out Russia trackfile γ 0.6 drove
+# 4,789 m before its crash, against 1,276 m with 0.3. docs/models.md ("The controller's lookahead").
+DEFAULT_GAMMA_S = 0.6
+# The curve's speed as predicted. 1.2 laps the built-in circuit 12 s faster with no failure, but
+# crashes sooner on circuits the model has not seen (1.3: 1,270 m on Russia, and a crash at home).
+DEFAULT_SPEED_SCALE = 1.0
+
 
 @dataclass(frozen=True)
 class PursuitParams:
     wheelbase_m: float = 3.6
-    gamma: float = 0.3
+    gamma: float = DEFAULT_GAMMA_S
     min_lookahead_m: float = 6.0
     max_lookahead_m: float = 80.0
     max_steer_rad: float = 0.35
     samples: int = 60
-    speed_scale: float = 1.0
+    speed_scale: float = DEFAULT_SPEED_SCALE
     rear_axle_offset_m: float = 1.7
     max_reference_speed_mps: float = 120.0
     traction_cap: bool = True

@@ -38,8 +38,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--frame-rate", type=positive_float, default=None, help="model frame rate (default: the checkpoint's)"
     )
-    p.add_argument("--gamma", type=positive_float, default=0.3, help="pure-pursuit lookahead γ (s)")
-    p.add_argument("--speed-scale", type=positive_float, default=1.0, help="scale of the predicted curve's speed")
+    p.add_argument(
+        "--gamma", type=positive_float, default=None, help="pure-pursuit lookahead γ (s; default the controller's)"
+    )
+    p.add_argument(
+        "--speed-scale", type=positive_float, default=None,
+        help="scale of the predicted curve's speed (default the controller's)",
+    )  # fmt: skip
     p.add_argument("--min-lookahead", type=nonneg_float, default=6.0, help="shortest pure-pursuit lookahead (m)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], default="bangbang", help="the controller's speed law")
     p.add_argument(
@@ -96,9 +101,10 @@ def _closedloop(args) -> int:
 
     from evaluation.closedloop import ClosedLoopConfig, evaluate_closedloop
 
+    knobs = {k: v for k, v in (("gamma_s", args.gamma), ("speed_scale", args.speed_scale)) if v is not None}
     cfg = ClosedLoopConfig(
-        checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
-        frame_rate=args.frame_rate, gamma_s=args.gamma, speed_scale=args.speed_scale, out=args.out, seed=args.seed,
+        **knobs, checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
+        frame_rate=args.frame_rate, out=args.out, seed=args.seed,
         min_lookahead_m=args.min_lookahead, speed_law=args.speed_law, threads=args.threads,
         looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure, progress=not args.no_progress,
     )  # fmt: skip

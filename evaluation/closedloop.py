@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
 from protocol.errors import UsageError
 
 
@@ -35,9 +36,9 @@ class ClosedLoopConfig(BaseModel):
     runs: int = Field(default=1, ge=1)
     sim_rate: float = 60.0
     frame_rate: float | None = None
-    gamma_s: float = Field(default=0.3, gt=0)
+    gamma_s: float = Field(default=DEFAULT_GAMMA_S, gt=0)
     min_lookahead_m: float = 6.0
-    speed_scale: float = Field(default=1.0, gt=0)
+    speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0)
     speed_law: Literal["bangbang", "pi"] = "bangbang"
     crash_m: float = 8.0
     until_failure: bool = Field(default=False, description="end each run at its first boundary failure (longevity)")

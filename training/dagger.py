@@ -23,6 +23,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
 from protocol.errors import UsageError
 
 
@@ -46,9 +47,9 @@ class DaggerConfig(BaseModel):
         default="plain", description="plain: today's look; varied: a look per session from its seed"
     )
     val_sessions: int = Field(default=1, ge=0, description="sessions held out for validation")
-    gamma_s: float = 0.3
+    gamma_s: float = DEFAULT_GAMMA_S
     min_lookahead_m: float = 6.0
-    speed_scale: float = 1.0
+    speed_scale: float = DEFAULT_SPEED_SCALE
     progress: bool = True
 
 

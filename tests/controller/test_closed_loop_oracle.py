@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.pure_pursuit_control import PursuitParams, control
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S, PursuitParams, control
 from controller.speed_law import BangBang, PiSpeed
 from protocol import bezier
 
@@ -43,12 +43,14 @@ class Oracle:
         return bezier.fit(np.stack([pts @ f, pts @ left], -1), 7)
 
 
-def drive_one_lap(law, latency_frames: int = 0, compensate: bool = True, max_s: float = 100.0) -> dict:
+def drive_one_lap(
+    law, latency_frames: int = 0, compensate: bool = True, max_s: float = 100.0, gamma: float = DEFAULT_GAMMA_S
+) -> dict:
     sim = simulator_world.Simulator(simulator_world.SimConfig(track="builtin"), seed=0)
     st = sim.reset()
     oracle = Oracle(sim)
     metrics = ClosedLoopMetrics(sim.track)
-    params = PursuitParams()
+    params = PursuitParams(gamma=gamma)
     queue: list[np.ndarray] = []
     for _ in range(int(max_s * FPS)):
         queue.append(oracle.predict(st))
@@ -67,15 +69,22 @@ def drive_one_lap(law, latency_frames: int = 0, compensate: bool = True, max_s: 
 
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("law", [BangBang(), PiSpeed()], ids=["bangbang", "pi"])
-def test_oracle_predictions_drive_a_clean_lap(law):
-    res = drive_one_lap(law)
+@pytest.mark.parametrize(
+    ("gamma", "raceline_m"),
+    # perfect predictions are followed closest with a short lookahead; the default (tuned for a learned
+    # model's noisier curves) cuts the corners a little more: 0.51 m measured with bang-bang
+    [(0.3, 0.5), (DEFAULT_GAMMA_S, 0.7)],
+    ids=["gamma0.3", "default"],
+)
+def test_oracle_predictions_drive_a_clean_lap(law, gamma, raceline_m):
+    res = drive_one_lap(law, gamma=gamma)
     print(
-        f"{type(law).__name__}: {res['lap_times']}, BF {res['boundary_failures']}, "
+        f"{type(law).__name__} γ {gamma}: {res['lap_times']}, BF {res['boundary_failures']}, "
         f"mean/max raceline distance {res['mean_raceline_distance_m']:.3f}/{res['max_raceline_distance_m']:.3f} m"
     )
     assert len(res["lap_times"]) == 1 and res["lap_times"][0] < 75.0  # the expert: ≈ 65 s
     assert res["boundary_failures"] == 0
-    assert res["mean_raceline_distance_m"] < 0.5
+    assert res["mean_raceline_distance_m"] < raceline_m
 
 
 @pytest.mark.slow
