@@ -177,8 +177,8 @@ class ControllerNode:
             th.join(timeout=1)
 
     def close(self) -> None:
-        """Send a last safe command, undeclare everything (the reader threads end with their channels), and
-        close the session this node runs on last (after a renewal, not the one it was given)."""
+        """Send a last safe command, undeclare everything (the reader threads end with their channels), then
+        close the session the node runs on (after a renewal, the fresh one; the old one is closed already)."""
         if self._renewal is not None:
             self._renewal.stop()
         with contextlib.suppress(Exception):
