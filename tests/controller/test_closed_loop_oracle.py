@@ -90,7 +90,8 @@ def test_oracle_predictions_drive_a_clean_lap(law, gamma, raceline_m):
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_dead_reckoning_rescues_a_200ms_late_prediction():
-    late = drive_one_lap(PiSpeed(), latency_frames=12, compensate=True)
+    # γ 0.3: with the default 0.6 the long lookahead alone absorbs 200 ms (no failure even uncompensated)
+    late = drive_one_lap(PiSpeed(), latency_frames=12, compensate=True, gamma=0.3)
     assert len(late["lap_times"]) == 1 and late["boundary_failures"] == 0
-    blind = drive_one_lap(PiSpeed(), latency_frames=12, compensate=False, max_s=80.0)
+    blind = drive_one_lap(PiSpeed(), latency_frames=12, compensate=False, max_s=80.0, gamma=0.3)
     assert blind["boundary_failures"] > late["boundary_failures"]
