@@ -179,7 +179,7 @@ def _run(args: argparse.Namespace) -> int:
     print(
         f"deepracing controller: stopped after {st.commands} commands ({st.safe} safe), {st.predictions} predictions, "
         f"{st.telemetry} telemetry messages, {st.bad_messages} malformed, {st.errors} unfollowable"
-        + (f", Zenoh sessions renewed: {st.renewals}" if st.renewals else "")
+        + (f", Zenoh sessions renewed: {node.renewals}" if node.renewals else "")
         + (
             f", {st.telemetry_waits} waited for their frame's telemetry ({st.telemetry_late} in vain)"
             if settings.lockstep

@@ -86,7 +86,6 @@ class Stats:
     errors: int = 0
     telemetry_waits: int = 0  # lockstep: predictions that came before their frame's telemetry
     telemetry_late: int = 0  # lockstep: ... and were followed with older telemetry after the wait
-    renewals: int = 0  # Zenoh sessions opened afresh after the link to the router died
 
 
 class ControllerNode:
@@ -165,7 +164,6 @@ class ControllerNode:
             generation = self._generation
         self.session = session
         self._entities, self._threads = self._declare(session, generation)
-        self.stats.renewals += 1
         self._wake.set()
         *others, old_pub = old_entities
         with self._pub_lock, contextlib.suppress(Exception):  # no put is on its way through it now
@@ -175,6 +173,11 @@ class ControllerNode:
                 ent.undeclare()
         for th in old_threads:
             th.join(timeout=1)
+
+    @property
+    def renewals(self) -> int:
+        """Zenoh sessions opened afresh after the link to the router died."""
+        return 0 if self._renewal is None else self._renewal.renewals
 
     def close(self) -> None:
         """Send a last safe command, undeclare everything (the reader threads end with their channels), then

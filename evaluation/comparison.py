@@ -60,7 +60,8 @@ def _training(run: Path) -> tuple[int | None, float | None, float | None]:
         json.loads((run / "config.json").read_text()).get("batch_size", 32) if (run / "config.json").is_file() else 32
     )
     last = rows[-1]
-    # elapsed_s restarts at each --resume: the run's time is the sum of each part's last value
+    # elapsed_s counts the whole run across resumes, except in runs resumed from a last.pt older than
+    # that (it restarted at each part): the sum of each part's last value is right for both
     elapsed = [float(r["elapsed_s"]) for r in rows]
     train_s = sum(a for a, b in zip(elapsed, [*elapsed[1:], 0.0], strict=True) if b < a)
     return int(last["step"]) * int(batch), train_s, float(last["val_loss"])

@@ -54,7 +54,7 @@ CUT_S = 3.0
 # not the network. The agent's own limit (500 ms, its default) still guards what is applied.
 STALE_MS = "250"
 # Issue 14's target: driving within 0.5 s of a restored link; the bound leaves a loaded, shared 2-core box
-# room. Server link: 0.11-0.37 s measured (1.6 s with Zenoh's default 10 s lease, which this bound catches).
+# room. Server link: 0.11-0.47 s measured (1.6 s with Zenoh's default 10 s lease, which this bound catches).
 # Controller and game host links: 0.06-0.30 s and 0.15-0.23 s since both renew their Zenoh session on a
 # lost link (before: 0.63-1.30 s in 5 of 11 runs, and 1.00-1.04 s in 3 of 3: Zenoh's reconnect joined the
 # router's dying session; protocol/session_renewal.py). The game host's link once took 1.90 s in a
