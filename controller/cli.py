@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--config", type=Path, help="TOML or JSON file with controller settings")
     p.add_argument("--car", help="car id (default 0)")
-    p.add_argument("--gamma", type=float, help="lookahead = gamma · speed, seconds (default 0.3)")
+    p.add_argument("--gamma", type=float, help="lookahead = gamma · speed, seconds (default 0.6)")
     p.add_argument("--wheelbase", type=float, dest="wheelbase_m", help="metres (default 3.6)")
     p.add_argument("--min-lookahead", type=float, dest="min_lookahead_m", help="metres (default 6)")
     p.add_argument("--max-lookahead", type=float, dest="max_lookahead_m", help="metres (default 80)")
@@ -48,6 +48,12 @@ def register(subparsers) -> None:
     p.add_argument("--samples", type=positive_int, help="uniform samples of the predicted curve (default 60)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], help="bangbang (the paper's, default) or pi")
     p.add_argument("--speed-scale", type=float, help="multiplies the curve's reference speed (default 1)")
+    p.add_argument(
+        "--corner-cap",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="cap the reference speed by the grip the predicted curve's bends allow",
+    )
     p.add_argument("--stale-ms", type=float, dest="stale_after_ms", help="prediction age limit (default 100 ms)")
     p.add_argument("--safe-brake", type=float, help="brake of the safe command (default 0.5)")
     p.add_argument(
@@ -110,6 +116,7 @@ _FLAGS = (
     "samples",
     "speed_law",
     "speed_scale",
+    "corner_cap",
     "stale_after_ms",
     "safe_brake",
     "age_reference",
