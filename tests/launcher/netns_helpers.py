@@ -11,7 +11,9 @@ Run as a module, this file is a program for one namespace host:
   one JSON line each, car A's commands, predictions and telemetry, anything under the fake car's
   and car B's keys, every liveliness change, and its own predict queries without / with a wrong /
   with the right token;
-* ``rogue``: tries each attack of issue 14 with one certificate (or none) and writes what it got.
+* ``rogue``: tries each attack of issue 14 with one certificate (or none) and writes what it got;
+* ``arpwatch``: logs every ARP packet on the host's ``eth0`` (``ArpLog`` reads it), so that a
+  recovery figure can tell the kernel's own wait for a neighbour from ours.
 """
 
 from __future__ import annotations
@@ -160,7 +162,12 @@ class Lab:
     def deepracing(self, host: str, name: str, args: list[str]) -> Proc:
         """``deepracing ARGS`` in ``host``; with RUST_LOG set, Zenoh's own log too (the roles do not start it)."""
         if os.environ.get("RUST_LOG"):
-            boot = "import sys, runpy, zenoh; zenoh.init_log_from_env_or('error'); sys.argv[0] = 'deepracing'; "
+            # and the roles' own log at INFO with milliseconds (the agent configures none), to line up with Zenoh's
+            boot = (
+                "import logging, sys, runpy, zenoh; zenoh.init_log_from_env_or('error'); sys.argv[0] = 'deepracing'; "
+                "logging.basicConfig(level=logging.INFO, format='%(asctime)s.%(msecs)03d %(name)s %(levelname)s "
+                "%(message)s', datefmt='%H:%M:%S'); "
+            )
             return self.spawn(
                 host, name, ["-c", boot + "runpy.run_module('launcher.main', run_name='__main__')", *args]
             )
@@ -227,7 +234,77 @@ def link_rtt_us(lab: Lab, target: str, sources: list[str], n: int = 50) -> dict[
         echo.stop(1.0)
 
 
+class ArpLog:
+    """The ARP packets a host's ``eth0`` sent and received, logged by ``arpwatch`` in its namespace.
+
+    Why: a link that comes back drops the first packets for a few ms (the switch side of the cable,
+    here the bridge port, is not forwarding yet). When the first one is an ARP request, the kernel
+    asks again only after ``retrans_time_ms`` (1 s by default), and every connect behind it waits
+    that long, whatever the roles do. ``kernel_wait_s`` measures that wait, so that a test can bound
+    the rest.
+    """
+
+    def __init__(self, lab: Lab, host: str, max_s: float = 300.0):
+        self.path = lab.log_dir / f"arp-{host}.jsonl"
+        self.proc = lab.spawn(host, f"arpwatch-{host}", ["-m", "tests.launcher.netns_helpers", "arpwatch", "--out", str(self.path), "--max-s", str(max_s)])  # fmt: skip
+        self.proc.wait_line("arpwatch ready", 20)
+
+    def records(self) -> list[dict]:
+        with contextlib.suppress(OSError):
+            return [json.loads(ln) for ln in self.path.read_text().splitlines() if ln.endswith("}")]
+        return []
+
+    def kernel_wait_s(self, peer: str, after_ns: int, before_ns: int) -> float:
+        """Seconds from this host's first ARP request for ``peer`` in (after, before) to ``peer``'s first
+        reply, when a second request went out before that reply (the first one was lost); else 0."""
+        recs = [r for r in self.records() if after_ns < r["t"] < before_ns]
+        asked = [r["t"] for r in recs if r["out"] and r["op"] == "req" and r["tpa"] == peer]
+        answered = [r["t"] for r in recs if not r["out"] and r["op"] == "rep" and r["spa"] == peer]
+        if not asked or not answered:
+            return 0.0
+        first, reply = asked[0], answered[0]
+        return (reply - first) / 1e9 if any(first < t < reply for t in asked[1:]) else 0.0
+
+
 # ---------------------------------------------------------------- programs run inside a namespace
+
+
+def _arpwatch(args) -> int:
+    """Each ARP packet on eth0, sent or received: one JSON line (monotonic ns: the same clock in every namespace)."""
+    import ctypes
+    import socket
+    import struct
+
+    # every protocol (a socket for ARP alone is never shown what the host sends), kernel-filtered to ARP:
+    # ldh [12]; jeq #0x806 → accept, else drop
+    sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(0x0003))
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *i) for i in ((0x28, 0, 0, 12), (0x15, 0, 1, 0x806), (0x06, 0, 0, 0x40000), (0x06, 0, 0, 0))))  # fmt: skip
+    sock.setsockopt(socket.SOL_SOCKET, 26, struct.pack("HL", 4, ctypes.addressof(code)))  # SO_ATTACH_FILTER
+    sock.bind(("eth0", 0))
+    sock.settimeout(0.2)
+    out = _Out(args.out)
+    print("arpwatch ready", flush=True)
+    deadline = time.monotonic() + args.max_s
+    while time.monotonic() < deadline:
+        try:
+            data, addr = sock.recvfrom(128)
+        except TimeoutError:
+            continue
+        except OSError:  # the link is down (ENETDOWN): it comes back
+            time.sleep(0.01)
+            continue
+        t = time.monotonic_ns()
+        if len(data) < 42:
+            continue
+        op = struct.unpack("!H", data[20:22])[0]
+        out(
+            t=t,
+            out=addr[2] == socket.PACKET_OUTGOING,
+            op="req" if op == 1 else "rep",
+            spa=socket.inet_ntoa(data[28:32]),
+            tpa=socket.inet_ntoa(data[38:42]),
+        )
+    return 0
 
 
 def _session(connect: str, pki: Path, cn: str | None, timeout_ms: int = 5000):
@@ -458,8 +535,11 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.choices["rogue"]
     r.add_argument("--fake-car", default="Z", help="a car that does not exist")
     r.add_argument("--seconds", type=float, default=2.0, help="how long to publish")
+    a = sub.add_parser("arpwatch")
+    a.add_argument("--out", type=Path, required=True, help="JSON lines, one per ARP packet")
+    a.add_argument("--max-s", type=float, default=300.0, help="stop after this long")
     args = p.parse_args(argv)
-    return _monitor(args) if args.what == "monitor" else _rogue(args)
+    return {"monitor": _monitor, "rogue": _rogue, "arpwatch": _arpwatch}[args.what](args)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@ time, values) on the same monotonic clock as every message's stamps.
 One fleet for the module: the loop drives while rogues (no certificate; car B's controller and
 agent certificates) try every attack of issue 14; the server's cable is pulled for 3 s, then the
 controller's, then the game host's; then the server is killed and restarted. Printed: link RTT, frame → command applied
-p50/p99, each restore → first fresh command applied, and each attack's result. With RUST_LOG set,
+p50/p99, each restore → first fresh command applied (and how much of it the kernel spent asking
+again for the router's address: netns_helpers.ArpLog), and each attack's result. With RUST_LOG set,
 the roles also write Zenoh's own log (netns_helpers.Lab.deepracing).
 """
 
@@ -37,6 +38,7 @@ pytest.importorskip("cryptography")
 from tests.launcher.netns_helpers import (
     ROGUE_MODEL,
     ROGUE_STEER,
+    ArpLog,
     Lab,
     link_rtt_us,
     namespaces_unavailable,
@@ -54,13 +56,14 @@ CUT_S = 3.0
 # not the network. The agent's own limit (500 ms, its default) still guards what is applied.
 STALE_MS = "250"
 # Issue 14's target: driving within 0.5 s of a restored link; the bound leaves a loaded, shared 2-core box
-# room. Server link: 0.11-0.47 s measured (1.6 s with Zenoh's default 10 s lease, which this bound catches).
-# Controller and game host links: 0.06-0.30 s and 0.15-0.23 s since both renew their Zenoh session on a
+# room. Server link: 0.11-0.68 s measured (1.6 s with Zenoh's default 10 s lease, which this bound catches).
+# Controller and game host links: 0.06-0.30 s and 0.15-0.49 s since both renew their Zenoh session on a
 # lost link (before: 0.63-1.30 s in 5 of 11 runs, and 1.00-1.04 s in 3 of 3: Zenoh's reconnect joined the
-# router's dying session; protocol/session_renewal.py). The game host's link once took 1.90 s in a
-# fresh-clone CI run beside another evaluation (0.15-0.23 s in 4 of 4 runs here before it; cause not
-# found yet): its bound is wider until it is.
-RECOVERY_TARGET_S, LINK_BOUND_S, GAME_LINK_BOUND_S = 0.5, 1.0, 2.5
+# router's dying session; protocol/session_renewal.py). Not ours, and not counted: the kernel's wait when
+# the link's first ARP request is lost (sent in the first few ms of the link coming up, before the switch
+# port forwards), 1.0 s until it asks again (retrans_time_ms), with every connect queued behind it (likely the
+# game host's 1.90 s once; 1.16-1.34 s in 3 of 40 cuts timed to hit that window; netns_helpers.ArpLog).
+RECOVERY_TARGET_S, LINK_BOUND_S = 0.5, 1.0
 
 
 class JoyLog:
@@ -167,12 +170,14 @@ def _tls(pki: Path, cn: str) -> list[str]:
     return ["--zenoh-ca", str(pki / "ca.pem"), "--zenoh-cert", str(pki / f"{cn}.pem"), "--zenoh-key", str(pki / f"{cn}.key"), "--zenoh-mtls"]  # fmt: skip
 
 
-def _cut(lab: Lab, host: str, seconds: float) -> tuple[int, int]:
+def _cut(lab: Lab, host: str, seconds: float) -> tuple[int, int, int]:
+    """(cut, restore asked, restored) monotonic ns: no packet leaves the host between the first two."""
     t_down = time.monotonic_ns()
     lab.link(host, up=False)
     time.sleep(seconds)
+    t_restore = time.monotonic_ns()
     lab.link(host, up=True)
-    return t_down, time.monotonic_ns()
+    return t_down, t_restore, time.monotonic_ns()
 
 
 @dataclass
@@ -334,41 +339,46 @@ def test_the_loop_drives_across_namespaces_and_every_attack_is_refused(fleet):
 
 def test_driving_resumes_after_each_link_returns(fleet):
     f = fleet
-    t_srv_down, t_srv_up = _cut(f.lab, "gpu", CUT_S)
-    _wait(lambda: f.applied(t_srv_up), 30, "driving after the server's link", *f.running())
-    time.sleep(1.0)
-    t_ctl_down, t_ctl_up = _cut(f.lab, "ctl", CUT_S)
-    _wait(lambda: f.applied(t_ctl_up), 30, "driving after the controller's link", *f.running())
-    time.sleep(1.0)
-    t_game_down, t_game_up = _cut(f.lab, "game", CUT_S)
-    _wait(lambda: f.applied(t_game_up), 30, "driving after the game host's link", *f.running())
-    time.sleep(0.5)
+    hosts = {"gpu": "server", "ctl": "controller", "game": "game host"}
+    arp = {h: ArpLog(f.lab, h, max_s=120) for h in hosts}
+    cuts = {}
+    for h, what in hosts.items():
+        cuts[h] = _cut(f.lab, h, CUT_S)
+        _wait(lambda t=cuts[h][2]: f.applied(t), 30, f"driving after the {what}'s link", *f.running())
+        time.sleep(1.0 if h != "game" else 0.5)
     cmds, applied = f.cmds(), f.applied(f.t_ready)
 
-    def recovery(t_down: int, t_up: int) -> tuple[float, float]:
-        """(link restored → first fresh command applied, s; link cut → car held safe, ms)."""
+    def recovery(host: str) -> tuple[float, float, float]:
+        """(link restored → first fresh command applied, s; of which the kernel's wait for a lost ARP
+        request, s; link cut → car held safe, ms)."""
+        t_down, t_restore, t_up = cuts[host]
         safe_at = [r["t"] for r in cmds if r["t"] > t_down and r["safe"]][:1]
         held = [w[0] for w in f.joy.writes if w[0] > t_down and (w[2], w[3], w[4]) == SAFE][:1]
         first = next(w for w, _c in applied if w > t_up)
-        return (first - t_up) / 1e9, (min(safe_at + held) - t_down) / 1e6 if safe_at + held else math.nan
+        kernel = arp[host].kernel_wait_s(f.lab.addr["router"], t_restore, first)
+        safe = (min(safe_at + held) - t_down) / 1e6 if safe_at + held else math.nan
+        return (first - t_up) / 1e9, kernel, safe
 
-    srv_rec, srv_safe = recovery(t_srv_down, t_srv_up)
-    ctl_rec, ctl_safe = recovery(t_ctl_down, t_ctl_up)
-    game_rec, game_safe = recovery(t_game_down, t_game_up)
+    rec = {h: recovery(h) for h in hosts}
     ages_ms = [(w - c["cap"]) / 1e6 for w, c in applied]
+    lines = []
+    for h, what in hosts.items():
+        r, kernel, safe = rec[h]
+        lost = f" ({kernel:.3f} s of it the kernel's wait for a lost ARP request)" if kernel else ""
+        lines.append(
+            f"{what} link cut {CUT_S:.0f} s: safe after {safe:.0f} ms, first fresh command applied {r:.3f} s "
+            f"after the link came back{lost}" + (f" (target {RECOVERY_TARGET_S} s)" if h == "ctl" else "")
+        )
     print(
-        f"\nserver link cut {CUT_S:.0f} s: safe after {srv_safe:.0f} ms, first fresh command applied {srv_rec:.3f} s "
-        f"after the link came back\ncontroller link cut {CUT_S:.0f} s: safe after {ctl_safe:.0f} ms, first fresh "
-        f"command applied {ctl_rec:.3f} s after the link came back (target {RECOVERY_TARGET_S} s)\n"
-        f"game host link cut {CUT_S:.0f} s: safe after {game_safe:.0f} ms, first fresh command applied {game_rec:.3f} s "
-        "after the link came back\n"
-        f"{len(applied)} commands applied so far, the oldest {max(ages_ms):.0f} ms after its frame (limit {MAX_AGE_MS:.0f})"
+        "\n" + "\n".join(lines) + f"\n{len(applied)} commands applied so far, the oldest {max(ages_ms):.0f} ms after "
+        f"its frame (limit {MAX_AGE_MS:.0f})"
     )
     stale = [a for a in ages_ms if a > MAX_AGE_MS + 10.0]
     assert not stale, f"commands applied older than {MAX_AGE_MS} ms: {stale[:10]}"
-    assert max(srv_safe, ctl_safe, game_safe) < 1000, (srv_safe, ctl_safe, game_safe)
-    assert max(srv_rec, ctl_rec) < LINK_BOUND_S, (srv_rec, ctl_rec)
-    assert game_rec < GAME_LINK_BOUND_S, game_rec
+    assert max(safe for _r, _k, safe in rec.values()) < 1000, rec
+    # ours: everything but the kernel's ARP retry, on every link (a lost first ARP costs any host the same)
+    assert all(r - kernel < LINK_BOUND_S for r, kernel, _s in rec.values()), rec
+    assert all(kernel < 1.5 for _r, kernel, _s in rec.values()), rec  # one retry (retrans_time_ms 1000), no more
 
 
 def test_a_killed_server_is_replaced_by_a_restarted_one(fleet):
