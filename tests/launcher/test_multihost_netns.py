@@ -62,7 +62,7 @@ STALE_MS = "250"
 # router's dying session; protocol/session_renewal.py). Not ours, and not counted: the kernel's wait when
 # the link's first ARP request is lost (sent in the first few ms of the link coming up, before the switch
 # port forwards), 1.0 s until it asks again (retrans_time_ms), with every connect queued behind it (likely the
-# game host's 1.90 s once; 1.16-1.34 s in 3 of 40 cuts timed to hit that window; netns_helpers.ArpLog).
+# game host's 1.90 s once; 1.16-1.34 s in 3 of 53 cuts timed to hit that window; netns_helpers.ArpLog).
 RECOVERY_TARGET_S, LINK_BOUND_S = 0.5, 1.0
 
 
