@@ -190,4 +190,6 @@ def _run(args: argparse.Namespace) -> int:
         pass
     finally:
         service.stop()
+        if service.node is not None and service.node.renewal is not None:
+            print(f"deepracing server: Zenoh sessions renewed: {service.renewals}", flush=True)
     return 0

@@ -4,6 +4,10 @@ Start-up order matters: HTTP listening (the CLI opens it first, so /readyz answe
 nothing) → load → build and pick the inference path → warm up → subscribe and serve → only then
 declare the liveliness token (readiness), so a controller never sees a server that would answer
 its first frames seconds late.
+
+A client of a router (a session this service opened, client mode) renews its Zenoh session when the
+link dies (:class:`inference_server.zenoh_node.ZenohNode`, ``protocol.session_renewal``); the count
+is in the status line and in ``deepracing_server_zenoh_renewals`` on /metrics.
 """
 
 from __future__ import annotations
@@ -124,12 +128,37 @@ class InferenceService:
             self.session = session
         else:
             self.open_session()
-        self.node = ZenohNode(self.pipeline, self.session, self.settings.name, self.settings.token, self.settings.shard)
+        s = self.settings
+        self.node = ZenohNode(self.pipeline, self.session, s.name, s.token, s.shard, reopen=self._reopen())
         self.node.start()
+        if self.node.renewal is not None:
+            from prometheus_client import Gauge
+
+            Gauge(
+                "deepracing_server_zenoh_renewals",
+                "Zenoh sessions opened afresh after the link to the router died",
+                registry=self.metrics.registry,
+            ).set_function(lambda: self.node.renewals if self.node is not None else 0)
         self.ready = True
         self.phase = "ready"
         self.metrics.ready.set(1)
         self.node.declare_ready()
+
+    def _reopen(self):
+        """How the node opens a fresh session like this one: only for a client session of the service's own."""
+        if not self._owns_session or self.settings.zenoh.effective_mode != "client":
+            return None
+        import zenoh
+
+        from protocol.session_renewal import RENEWAL_OPEN_MS
+
+        config = self.settings.zenoh.to_json5(RENEWAL_OPEN_MS)
+        return lambda: zenoh.open(zenoh.Config.from_json5(config))
+
+    @property
+    def renewals(self) -> int:
+        """Zenoh sessions opened afresh after the link to the router died (0 without renewal)."""
+        return 0 if self.node is None else self.node.renewals
 
     def status_line(self) -> str:
         r = self.metrics.rolling(max(self.settings.status_interval_s, 1.0))
@@ -145,6 +174,7 @@ class InferenceService:
             f"p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (capture→publish), dropped {int(drops)}, "
             f"deadline misses {int(self.metrics.registry.get_sample_value('deepracing_server_deadline_misses_total') or 0)}, "
             f"{self.engine.accel} on {self.engine.device}"
+            + (f", Zenoh session renewed {self.renewals} time(s)" if self.renewals else "")
         )
 
     def run_forever(self, print_fn=print) -> None:
@@ -160,8 +190,9 @@ class InferenceService:
             self.node.stop()
         if self.http:
             self.http.stop()
-        if self._owns_session and self.session is not None:
-            self.session.close()
+        session = self.node.session if self.node is not None else self.session  # a renewal's, if any
+        if self._owns_session and session is not None:
+            session.close()
         self.session = None
 
 
