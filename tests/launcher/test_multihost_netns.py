@@ -56,10 +56,10 @@ CUT_S = 3.0
 # not the network. The agent's own limit (500 ms, its default) still guards what is applied.
 STALE_MS = "250"
 # Issue 14's target: driving within 0.5 s of a restored link; the bound leaves a loaded, shared 2-core box
-# room. Server link: 0.11-0.68 s measured (1.6 s with Zenoh's default 10 s lease, which this bound catches).
-# Controller and game host links: 0.06-0.30 s and 0.15-0.49 s since both renew their Zenoh session on a
-# lost link (before: 0.63-1.30 s in 5 of 11 runs, and 1.00-1.04 s in 3 of 3: Zenoh's reconnect joined the
-# router's dying session; protocol/session_renewal.py). Not ours, and not counted: the kernel's wait when
+# room. Every role renews its Zenoh session on a lost link (protocol/session_renewal.py): server link
+# 0.18-0.31 s (before, on Zenoh's own reconnect: 0.11-0.68 s; 1.6 s with its default 10 s lease), controller
+# 0.06-0.30 s, game host 0.15-0.49 s (before: 0.63-1.30 s in 5 of 11 runs, and 1.00-1.04 s in 3 of 3:
+# Zenoh's reconnect joined the router's dying session). Not ours, and not counted: the kernel's wait when
 # the link's first ARP request is lost (sent in the first few ms of the link coming up, before the switch
 # port forwards), 1.0 s until it asks again (retrans_time_ms), with every connect queued behind it (likely the
 # game host's 1.90 s once; 1.16-1.34 s in 3 of 53 cuts timed to hit that window; netns_helpers.ArpLog).
@@ -367,7 +367,7 @@ def test_driving_resumes_after_each_link_returns(fleet):
         lost = f" ({kernel:.3f} s of it the kernel's wait for a lost ARP request)" if kernel else ""
         lines.append(
             f"{what} link cut {CUT_S:.0f} s: safe after {safe:.0f} ms, first fresh command applied {r:.3f} s "
-            f"after the link came back{lost}" + (f" (target {RECOVERY_TARGET_S} s)" if h == "ctl" else "")
+            f"after the link came back{lost} (target {RECOVERY_TARGET_S} s)"
         )
     print(
         "\n" + "\n".join(lines) + f"\n{len(applied)} commands applied so far, the oldest {max(ages_ms):.0f} ms after "
