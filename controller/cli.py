@@ -48,12 +48,6 @@ def register(subparsers) -> None:
     p.add_argument("--samples", type=positive_int, help="uniform samples of the predicted curve (default 60)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], help="bangbang (the paper's, default) or pi")
     p.add_argument("--speed-scale", type=float, help="multiplies the curve's reference speed (default 1)")
-    p.add_argument(
-        "--corner-cap",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="cap the reference speed by the grip the predicted curve's bends allow",
-    )
     p.add_argument("--stale-ms", type=float, dest="stale_after_ms", help="prediction age limit (default 100 ms)")
     p.add_argument("--safe-brake", type=float, help="brake of the safe command (default 0.5)")
     p.add_argument(
@@ -116,7 +110,6 @@ _FLAGS = (
     "samples",
     "speed_law",
     "speed_scale",
-    "corner_cap",
     "stale_after_ms",
     "safe_brake",
     "age_reference",

@@ -11,7 +11,7 @@ from typing import Any, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from controller.pure_pursuit_control import DEFAULT_CORNER_CAP, DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
 from protocol import keys
 from protocol.settings import LayeredSettings
 from protocol.zenoh_config import ZenohSettings
@@ -41,14 +41,6 @@ class ControllerSettings(LayeredSettings):
         default="bangbang", description="bangbang: the paper's full throttle / full brake; pi: PI + feed-forward"
     )
     speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0, description="multiplies the curve's reference speed")
-    corner_cap: bool = Field(
-        default=DEFAULT_CORNER_CAP,
-        description="cap the reference speed by the grip the predicted curve's bends allow (controller.corner_speed)",
-    )
-    corner_grip_share: float = Field(default=0.85, gt=0, le=1.5, description="share of the grip the corner cap uses")
-    corner_brake_mps2: float = Field(
-        default=25.0, gt=0, description="deceleration the corner cap assumes before a bend"
-    )
     traction_cap: bool = Field(default=True, description="cap throttle by the grip cornering leaves")
     lateral_grip_mps2: float = Field(default=14.2, gt=0, description="lateral acceleration limit at rest")
     lateral_grip_per_v2: float = Field(default=0.0049, ge=0, description="limit growth with downforce, per (m/s)²")

@@ -7,8 +7,7 @@ Steps (the paper's §Pure Pursuit and §Implementation details):
    the car's reference point, ``rear_axle_offset_m`` ahead of it), keep only the part of the curve
    from the car's current position on, pick the sample whose distance is closest to γ·v (clamped);
 4. steering: pure pursuit arc through that point (protocol.pure_pursuit), normalised by full lock;
-5. reference speed: the curve's speed at the lookahead sample (times the speed scale), optionally
-   capped by the grip the curve's bends allow (controller.corner_speed); the speed law turns it into pedals;
+5. reference speed: the curve's speed at the lookahead sample; the speed law turns it into pedals;
    throttle and brake are capped by the grip cornering leaves (friction circle: no wheelspin, no lock-up).
 """
 
@@ -18,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.corner_speed import CornerLimit, corner_speed_cap
 from controller.ego_motion import dead_reckon
 from controller.speed_law import SpeedLaw
 from protocol import bezier, pure_pursuit
@@ -31,8 +29,6 @@ DEFAULT_GAMMA_S = 0.6
 # The curve's speed as predicted. 1.2 laps the built-in circuit 12 s faster with no failure, but
 # crashes sooner on circuits the model has not seen (1.3: 1,270 m on Russia, and a crash at home).
 DEFAULT_SPEED_SCALE = 1.0
-# Cap the reference by the grip the predicted curve's bends allow (controller.corner_speed).
-DEFAULT_CORNER_CAP = False
 
 
 @dataclass(frozen=True)
@@ -51,9 +47,6 @@ class PursuitParams:
     lateral_grip_per_v2: float = 0.0049
     brake_cap: bool = True
     full_brake_decel_mps2: float = 42.0
-    corner_cap: bool = DEFAULT_CORNER_CAP
-    corner_grip_share: float = 0.85
-    corner_brake_mps2: float = 25.0
 
     @classmethod
     def from_settings(cls, s) -> PursuitParams:  # s: controller.config.ControllerSettings
@@ -72,17 +65,6 @@ class PursuitParams:
             lateral_grip_per_v2=s.lateral_grip_per_v2,
             brake_cap=s.brake_cap,
             full_brake_decel_mps2=s.full_brake_decel_mps2,
-            corner_cap=s.corner_cap,
-            corner_grip_share=s.corner_grip_share,
-            corner_brake_mps2=s.corner_brake_mps2,
-        )
-
-    def corner_limit(self) -> CornerLimit:
-        return CornerLimit(
-            grip_mps2=self.lateral_grip_mps2,
-            grip_per_v2=self.lateral_grip_per_v2,
-            grip_share=self.corner_grip_share,
-            brake_mps2=self.corner_brake_mps2,
         )
 
 
@@ -96,7 +78,6 @@ class Tracking:
     lookahead_point: tuple[float, float]  # ego frame now, origin at the rear axle
     lookahead_index: int
     reference_speed: float  # m/s
-    corner_cap_mps: float = float("inf")  # what the curve's bends allowed (inf: not capped)
 
 
 def lookahead_distance(speed: float, p: PursuitParams) -> float:
@@ -140,16 +121,13 @@ def track(
     idx = start + pure_pursuit.select_lookahead(ahead, la)
     delta = pure_pursuit.steering_angle(pts[idx], params.wheelbase_m)
     steer = float(np.clip(delta / params.max_steer_rad, -1.0, 1.0))
-    reference = min(speeds[idx] * params.speed_scale, params.max_reference_speed_mps)
-    cap = corner_speed_cap(control_points, pts, speeds, start, params.corner_limit()) if params.corner_cap else np.inf
     return Tracking(
         steer=steer,
         steering_angle_rad=delta,
         lookahead_m=la,
         lookahead_point=(float(pts[idx, 0]), float(pts[idx, 1])),
         lookahead_index=idx,
-        reference_speed=float(min(reference, cap)),
-        corner_cap_mps=float(cap),
+        reference_speed=float(min(speeds[idx] * params.speed_scale, params.max_reference_speed_mps)),
     )
 
 

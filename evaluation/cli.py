@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 
@@ -45,10 +44,6 @@ def register(subparsers) -> None:
     p.add_argument(
         "--speed-scale", type=positive_float, default=None,
         help="scale of the predicted curve's speed (default the controller's)",
-    )  # fmt: skip
-    p.add_argument(
-        "--corner-cap", action=argparse.BooleanOptionalAction, default=None,
-        help="cap the reference speed by the grip the predicted curve's bends allow (default the controller's)",
     )  # fmt: skip
     p.add_argument("--min-lookahead", type=nonneg_float, default=6.0, help="shortest pure-pursuit lookahead (m)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], default="bangbang", help="the controller's speed law")
@@ -106,11 +101,7 @@ def _closedloop(args) -> int:
 
     from evaluation.closedloop import ClosedLoopConfig, evaluate_closedloop
 
-    knobs = {
-        k: v
-        for k, v in (("gamma_s", args.gamma), ("speed_scale", args.speed_scale), ("corner_cap", args.corner_cap))
-        if v is not None
-    }
+    knobs = {k: v for k, v in (("gamma_s", args.gamma), ("speed_scale", args.speed_scale)) if v is not None}
     cfg = ClosedLoopConfig(
         **knobs, checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, out=args.out, seed=args.seed,

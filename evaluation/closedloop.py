@@ -22,7 +22,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.pure_pursuit_control import DEFAULT_CORNER_CAP, DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
 from protocol.errors import UsageError
 
 
@@ -39,7 +39,6 @@ class ClosedLoopConfig(BaseModel):
     gamma_s: float = Field(default=DEFAULT_GAMMA_S, gt=0)
     min_lookahead_m: float = 6.0
     speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0)
-    corner_cap: bool = Field(default=DEFAULT_CORNER_CAP, description="cap speed by the predicted bends' grip")
     speed_law: Literal["bangbang", "pi"] = "bangbang"
     crash_m: float = 8.0
     until_failure: bool = Field(default=False, description="end each run at its first boundary failure (longevity)")
@@ -71,7 +70,6 @@ class TrajectoryPilot:
             gamma=cfg.gamma_s,
             min_lookahead_m=cfg.min_lookahead_m,
             speed_scale=cfg.speed_scale,
-            corner_cap=cfg.corner_cap,
             wheelbase_m=vehicle.wheelbase_m,
             max_steer_rad=vehicle.max_steer_rad,
         )
