@@ -19,7 +19,7 @@ from collections.abc import Callable
 from protocol import keys
 from protocol.clock_now import now_ns
 from protocol.messages import Command, Telemetry
-from protocol.session_renewal import RENEWAL_OPEN_MS, SessionRenewal
+from protocol.session_renewal import SessionRenewal, fresh_session_opener
 from protocol.zenoh_config import ZenohSettings
 
 _TS = struct.Struct("<Q")
@@ -49,9 +49,9 @@ class AgentPublisher:
         self.frames = self.telemetry_count = self.raw_count = 0
         self.errors = 0
         self.renewal: SessionRenewal | None = None
-        if self._own_session and settings.effective_mode == "client":
-            config = zenoh.Config.from_json5(settings.to_json5(RENEWAL_OPEN_MS))
-            self.renewal = SessionRenewal(self.session, lambda: zenoh.open(config), self._renewed)
+        reopen = fresh_session_opener(settings) if self._own_session else None
+        if reopen is not None:
+            self.renewal = SessionRenewal(self.session, reopen, self._renewed)
             self.renewal.start()
 
     def _declare(self, session) -> None:

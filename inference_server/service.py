@@ -146,14 +146,9 @@ class InferenceService:
 
     def _reopen(self):
         """How the node opens a fresh session like this one: only for a client session of the service's own."""
-        if not self._owns_session or self.settings.zenoh.effective_mode != "client":
-            return None
-        import zenoh
+        from protocol.session_renewal import fresh_session_opener
 
-        from protocol.session_renewal import RENEWAL_OPEN_MS
-
-        config = self.settings.zenoh.to_json5(RENEWAL_OPEN_MS)
-        return lambda: zenoh.open(zenoh.Config.from_json5(config))
+        return fresh_session_opener(self.settings.zenoh) if self._owns_session else None
 
     @property
     def renewals(self) -> int:

@@ -26,6 +26,17 @@ log = logging.getLogger("deepracing.zenoh")
 RENEWAL_OPEN_MS = 5000
 
 
+def fresh_session_opener(zenoh_settings) -> Callable[[], object] | None:
+    """How a role opens a session like its own for a renewal (``protocol.zenoh_config.ZenohSettings``);
+    None in peer mode, where there is no router link to renew."""
+    if zenoh_settings.effective_mode != "client":
+        return None
+    import zenoh
+
+    config = zenoh_settings.to_json5(RENEWAL_OPEN_MS)
+    return lambda: zenoh.open(zenoh.Config.from_json5(config))
+
+
 class SessionRenewal:
     """Watch ``session``'s transports to routers; once the last one closes, open a fresh session.
 

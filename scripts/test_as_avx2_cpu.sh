@@ -1,13 +1,11 @@
 #!/usr/bin/env bash
-# The README's test run: the suite, then the serving and protocol tests again as on an AVX2-only
-# CPU (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2), most users' CPUs. Where this CPU offers
-# nothing beyond AVX2 the first pass already ran there, so the second would repeat it exactly and
-# is skipped (it says so); DEEPRACING_AVX2_PASS=always runs it anyway. Extra arguments go to the
-# first pass.
+# The README's second test pass: the serving and protocol tests again as on an AVX2-only CPU
+# (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2), most users' CPUs. Where this CPU offers
+# nothing beyond AVX2 the suite's own pass already ran there, so this one would repeat it exactly
+# and is skipped (it says so); DEEPRACING_AVX2_PASS=always runs it anyway.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${VENV:-.venv}/bin/python
-"$PY" -m pytest "$@"
 beyond=$("$PY" -c 'from inference_server.cpu_support import detect
 print(" ".join(sorted(detect(environ={}).hardware - {"avx2"})))')
 if [ -n "$beyond" ] || [ "${DEEPRACING_AVX2_PASS:-}" = always ]; then
