@@ -10,6 +10,12 @@ as clock-sync residuals. On Linux the kernel stamps each datagram on arrival (SO
 CLOCK_REALTIME); the listener converts that to the monotonic clock with the offset between the
 two clocks read at receipt. Elsewhere (or with ``kernel_timestamps=False``) the stamp is
 ``now_ns()`` right after ``recvfrom_into`` returns.
+
+The wall clock may be slewed or stepped (NTP, a hypervisor's time sync) while datagrams wait in
+the queue: those stamped before the adjustment and converted after it land off by the adjustment,
+and a CI host once stepped its clock by 0.3 ms mid-burst so that later datagrams read earlier. The
+receive queue is FIFO, so arrival times never go back in queue order: a stamp is never earlier
+than the one before it (``arrival_stamp``).
 """
 
 from __future__ import annotations
@@ -49,6 +55,20 @@ def kernel_drops(sock: socket.socket) -> int | None:
         except OSError:
             continue
     return None
+
+
+def arrival_stamp(kernel_real_ns: int, t_mono: int, t_real: int, previous: int) -> int | None:
+    """The kernel's wall-clock arrival stamp on the monotonic clock; None where it cannot be right.
+
+    ``t_mono``/``t_real`` are the two clocks read at receipt. A stamp after receipt or more than 1 s
+    before it means a stepped wall clock (None: the caller keeps its plain stamp). Arrival order is
+    queue order, so the result is never earlier than ``previous`` (the stamp of the datagram before,
+    itself no later than ``t_mono``).
+    """
+    k = kernel_real_ns - (t_real - t_mono)
+    if not t_mono - 1_000_000_000 < k <= t_mono:
+        return None
+    return max(k, previous)
 
 
 class UdpListener:
@@ -126,6 +146,7 @@ class UdpListener:
         mono, real = now_ns, time.time_ns
         unpack = _TIMESPEC.unpack_from
         level = socket.SOL_SOCKET
+        previous = 0
         while not self._stop.is_set():
             try:
                 n, anc, flags, _ = recv(bufs, 64)
@@ -141,11 +162,12 @@ class UdpListener:
             for lvl, typ, data in anc:
                 if lvl == level and typ == SO_TIMESTAMPNS and len(data) >= 16:
                     sec, nsec = unpack(data)
-                    k = sec * 1_000_000_000 + nsec - (t_real - t_mono)
-                    if t_mono - 1_000_000_000 < k <= t_mono:  # a stepped wall clock: keep the plain stamp
-                        t = k
-                    else:
+                    k = arrival_stamp(sec * 1_000_000_000 + nsec, t_mono, t_real, previous)
+                    if k is None:  # a stepped wall clock: keep the plain stamp
                         self.stamp_fallbacks += 1
+                    else:
+                        t = k
+            previous = t
             if flags & socket.MSG_TRUNC:
                 self.truncated += 1
             self.received += 1

@@ -12,10 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from ca_helpers import CATALUNYA, sender_result, start_sender
+from hypothesis import given
+from hypothesis import strategies as st
 
 from capture_agent.telemetry.pipeline import TelemetryPipeline
 from capture_agent.telemetry.replay import CaptureFeeder, load_capture
-from capture_agent.telemetry.udp import UdpListener
+from capture_agent.telemetry.udp import UdpListener, arrival_stamp
 from protocol import f1
 from protocol.clock import ClockSync
 from protocol.recording import RecordingWriter, open_recording
@@ -99,6 +101,42 @@ def test_receive_stamps_are_monotonic_clock_at_arrival() -> None:
             assert t <= after + 1_000_000, (t - before, after - before)
     stamps = [t for t, _ in got]
     assert stamps == sorted(stamps)
+
+
+_NS = st.integers(0, 10**12)
+
+
+@given(
+    arrivals=st.lists(st.integers(0, 50_000_000), min_size=1, max_size=40).map(sorted),
+    offset=st.integers(10**15, 2 * 10**15),
+    step_at=st.integers(0, 40),
+    step=st.integers(-3_000_000, 3_000_000),
+    lag=st.integers(0, 2_000_000),
+)
+def test_a_wall_clock_step_mid_burst_keeps_stamps_ordered_and_within_the_step(
+    arrivals: list[int], offset: int, step_at: int, step: int, lag: int
+) -> None:
+    """A burst waits in the queue; the wall clock is stepped before datagram ``step_at`` is read
+    (what broke the order on a CI host: a 0.3 ms step). Stamps stay in arrival order, never after
+    receipt, and each is off by no more than the step."""
+    read_at = arrivals[-1] + lag
+    previous, stamps = 0, []
+    for k, arrived in enumerate(arrivals):
+        t_mono = read_at + k * 1_000  # read back to back
+        t_real = t_mono + offset + (step if k >= step_at else 0)
+        t = arrival_stamp(arrived + offset, t_mono, t_real, previous)
+        t = t_mono if t is None else t  # the listener's plain stamp
+        assert previous <= t <= t_mono
+        assert abs(t - arrived) <= abs(step)
+        stamps.append(previous := t)
+    assert stamps == sorted(stamps)
+
+
+@given(t_mono=_NS, offset=_NS, early=st.integers(1_000_000_000, 10**11))
+def test_a_stamp_from_after_receipt_or_long_before_is_refused(t_mono: int, offset: int, early: int) -> None:
+    assert arrival_stamp(t_mono + offset + 1, t_mono, t_mono + offset, 0) is None  # after receipt
+    assert arrival_stamp(t_mono + offset - early, t_mono, t_mono + offset, 0) is None
+    assert arrival_stamp(t_mono + offset, t_mono, t_mono + offset, 0) == t_mono
 
 
 def test_udp_port_in_use_is_a_usage_error() -> None:
