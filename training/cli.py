@@ -64,6 +64,11 @@ def register(subparsers) -> None:
     p.add_argument("--val-fraction", type=unit_float, default=0.2, help="share of recordings held out")
     p.add_argument("--val", nargs="*", default=None, help="names of the recordings to hold out")
     p.add_argument("--max-slip", type=positive_float, default=20.0, help="drop frames sliding more than this (degrees)")
+    p.add_argument(
+        "--retime-speed", type=positive_float, default=None, metavar="SCALE",
+        help="label each expert recording as if driven at this speed scale instead of its own (its "
+        "speed_scale metadata): the labels of a session at 0.9 read at 1.0 describe the full-pace path",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_label)
 
@@ -192,7 +197,7 @@ def _label(args) -> int:
     manifest = label(
         _recordings(args.recordings), args.out, horizon_s=args.horizon, num_points=args.points, order=args.order,
         image_size=(args.size[1], args.size[0]), val_fraction=args.val_fraction, val_recordings=args.val,
-        progress=not args.no_progress, max_slip_deg=args.max_slip,
+        progress=not args.no_progress, max_slip_deg=args.max_slip, retime_speed=args.retime_speed,
     )  # fmt: skip
     print(f"dataset {args.out}: {manifest['num_frames']} frames, {manifest['counts']}")
     return 0

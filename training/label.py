@@ -10,6 +10,13 @@ the frame's time (x forward, y left: built from the forward and right vectors, l
 the game's handedness never enters); velocities in that frame; steering/throttle/brake at the
 frame's time; and the least-squares Bézier fit of each label (protocol.bezier.fit). Everything is
 vectorised over frames: one spline per telemetry segment, evaluated at all N×K times at once.
+
+``retime_speed``: ``collect`` draws the expert's speed scale per session (0.8–1.0), so a model
+learns to drive at about 0.9 of the expert's pace. The expert's profile at scale s is the full
+profile times s along the same line, so the path it would have driven at scale S is the recorded
+one sampled at S/s of the time: the labels span ``horizon_s · S/s`` of the recording and the
+velocities are scaled by S/s. The frames are unchanged; what the model learns is where the car
+would be at the target pace.
 """
 
 from __future__ import annotations
@@ -143,9 +150,10 @@ def ego_rotations(forward: np.ndarray, right: np.ndarray):
 
 def label_segment(
     t: np.ndarray, pos: np.ndarray, fwd: np.ndarray, right: np.ndarray, controls: np.ndarray,
-    frame_t: np.ndarray, horizon_s: float, num_points: int,
+    frame_t: np.ndarray, horizon_s: float, num_points: int, time_scale: float = 1.0,
 ) -> dict[str, np.ndarray]:  # fmt: skip
-    """Labels for frames (times ``frame_t``, all inside [t0, t_end − horizon]) from one continuous segment."""
+    """Labels for frames (times ``frame_t``, all inside [t0, t_end − horizon · time_scale]) from one
+    continuous segment; ``time_scale`` > 1 reads the recording as driven that much faster."""
     from scipy.interpolate import CubicSpline
     from scipy.spatial.transform import RotationSpline
 
@@ -153,15 +161,15 @@ def label_segment(
     rots = RotationSpline(t, ego_rotations(fwd, right))
     ego = rots(frame_t).as_matrix()  # (N, 3, 3) columns: forward, left, up (world)
     axes = ego[:, :, :2]  # (N, 3, 2)
-    times = frame_t[:, None] + np.linspace(0.0, horizon_s, num_points)[None, :]  # (N, K)
+    times = frame_t[:, None] + np.linspace(0.0, horizon_s * time_scale, num_points)[None, :]  # (N, K)
     p = spline(times.ravel()).reshape(*times.shape, 3)
-    v = spline(times.ravel(), 1).reshape(*times.shape, 3)
+    v = spline(times.ravel(), 1).reshape(*times.shape, 3) * time_scale
     p0 = spline(frame_t)
     rel = p - p0[:, None, :]
     positions = np.einsum("nkd,nde->nke", rel, axes)
     velocities = np.einsum("nkd,nde->nke", v, axes)
     ctrl = np.stack([np.interp(frame_t, t, controls[:, j]) for j in range(3)], axis=1)
-    speed = np.linalg.norm(spline(frame_t, 1), axis=1)
+    speed = np.linalg.norm(spline(frame_t, 1), axis=1) * time_scale
     return {"positions": positions, "velocities": velocities, "controls": ctrl, "speed": speed}
 
 
@@ -194,9 +202,27 @@ def display_delay_s(metadata: dict[str, str], path: Path | str = "recording") ->
     return value / 1e3
 
 
+def retime_factor(metadata: dict[str, str], retime_speed: float | None, path: Path | str = "recording") -> float:
+    """How much faster than recorded the labels are read (1 without ``retime_speed``)."""
+    if retime_speed is None:
+        return 1.0
+    raw = metadata.get("speed_scale")
+    try:
+        recorded = float(raw)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise UsageError(
+            f"{path}: --retime-speed needs the expert's speed_scale in the recording's metadata "
+            f"(written by deepracing collect), found {raw!r}"
+        ) from None
+    if not recorded > 0:
+        raise UsageError(f"{path}: speed_scale metadata {recorded} is not positive")
+    return retime_speed / recorded
+
+
 def label_recording(
-    path: Path, horizon_s: float, num_points: int, image_size: tuple[int, int], max_slip_deg: float = 20.0
-) -> dict:
+    path: Path, horizon_s: float, num_points: int, image_size: tuple[int, int], max_slip_deg: float = 20.0,
+    retime_speed: float | None = None,
+) -> dict:  # fmt: skip
     """One recording → frames (N, H, W, 3) and label arrays for its frames whose horizon is covered."""
     from protocol.recording import RecordingError, open_recording
 
@@ -215,6 +241,8 @@ def label_recording(
     if not images:
         raise UsageError(f"{path}: no frames")
     delay_s = display_delay_s(rec.metadata, path)
+    scale = retime_factor(rec.metadata, retime_speed, path)
+    span_s = horizon_s * scale  # of the recording
     capture_ns = np.array([x[0] for x in metas], dtype=np.int64)
     stamped = np.array([x[1] for x in metas], dtype=np.float64)
     fids = np.array([x[2] for x in metas], dtype=np.int64)
@@ -232,18 +260,18 @@ def label_recording(
         # time, so the display delay is subtracted here (once, in either case)
         fitted = a + b * (capture_ns[inside] - ref) / 1e9 - delay_s
         ft = np.where(np.isfinite(stamped[inside]), stamped[inside], fitted)
-        ok = (ft >= seg.t[0]) & (ft <= seg.t[-1] - horizon_s)
+        ok = (ft >= seg.t[0]) & (ft <= seg.t[-1] - span_s)
         sel, ft = inside[ok], ft[ok]
         if len(sel) == 0:
             continue
         ft_all[sel] = ft
         parts.append(
-            label_segment(seg.t, seg.position, seg.forward, seg.right, seg.controls, ft, horizon_s, num_points)
+            label_segment(seg.t, seg.position, seg.forward, seg.right, seg.controls, ft, horizon_s, num_points, scale)
         )
         keep_idx.append(sel)
         seg_ids.append(np.full(len(sel), si, np.int32))
     if not keep_idx:
-        raise UsageError(f"{path}: no frame has {horizon_s} s of telemetry after it")
+        raise UsageError(f"{path}: no frame has {span_s:g} s of telemetry after it")
     idx = np.concatenate(keep_idx)
     out = {k: np.concatenate([p[k] for p in parts]).astype(np.float32) for k in parts[0]}
     # a car sliding sideways (a spin after a bad recovery) is no example to learn from
@@ -302,6 +330,7 @@ def label(
     val_recordings: list[str] | None = None,
     progress: bool = True,
     max_slip_deg: float = 20.0,
+    retime_speed: float | None = None,
 ) -> dict:
     """Label every recording and write one dataset; returns its manifest."""
     from protocol import bezier
@@ -319,7 +348,7 @@ def label(
         it = tqdm(recordings, desc="label", unit="rec")
     per = []
     for p in it:
-        per.append(label_recording(p, horizon_s, num_points, image_size, max_slip_deg))
+        per.append(label_recording(p, horizon_s, num_points, image_size, max_slip_deg, retime_speed))
     names = [str(p) for p in recordings]
     if val_recordings:
         val = [i for i, p in enumerate(recordings) if p.name in val_recordings or str(p) in val_recordings]
@@ -354,6 +383,7 @@ def label(
         "label_times": "linspace(0, horizon_s, num_points)",
         "frame_rate_hz": float(np.median(rates)) if rates else 0.0,
         "max_slip_deg": max_slip_deg,
+        "retime_speed": retime_speed,
         "dropped_slip": int(sum(r["dropped_slip"] for r in per)),
         "split": {"by": "recording", "val_recordings": val, "val_names": [names[i] for i in val]},
         "counts": {

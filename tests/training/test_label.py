@@ -12,9 +12,10 @@ from training.dataset import LabelledDataset
 from training.label import label
 
 
-def truth_labels(ds: LabelledDataset) -> tuple[np.ndarray, np.ndarray]:
+def truth_labels(ds: LabelledDataset, span_of=None) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth future positions (ego frame at the frame's true time, left = −right of the
-    simulator's state) from the truth sidecars, and the frames' true session times."""
+    simulator's state) from the truth sidecars, and the frames' true session times; ``span_of``
+    (recording index → seconds of the recording the labels cover) defaults to the horizon."""
     k = ds.arrays["positions"].shape[1]
     gt = np.zeros_like(ds.arrays["positions"], dtype=np.float64)
     t_true = np.zeros(len(ds))
@@ -29,7 +30,8 @@ def truth_labels(ds: LabelledDataset) -> tuple[np.ndarray, np.ndarray]:
             spline = CubicSpline(tr["session_time"][m], tr["position"][m], axis=0)
             fs, jj = sel[ep == e], j[ep == e]
             t0 = tr["session_time"][jj]
-            times = t0[:, None] + np.linspace(0, ds.horizon_s, k)[None]
+            span = ds.horizon_s if span_of is None else span_of(ri)
+            times = t0[:, None] + np.linspace(0, span, k)[None]
             rel = spline(times.ravel()).reshape(*times.shape, 3) - tr["position"][jj][:, None]
             f, left = tr["forward"][jj], -tr["right"][jj]
             gt[fs] = np.stack([np.einsum("nkd,nd->nk", rel, f), np.einsum("nkd,nd->nk", rel, left)], -1)
@@ -72,6 +74,40 @@ def test_labels_match_simulator_ground_truth(recorded):
     assert set(ds.arrays["recording"][ds.window_ends("val", 5)]).isdisjoint(
         ds.arrays["recording"][ds.window_ends("train", 5)]
     )
+
+
+def test_retimed_labels_are_the_recorded_path_at_the_target_pace(recorded):
+    """--retime-speed 1.0 on sessions the expert drove at 0.8–1.0 of its pace: each label spans
+    horizon / speed_scale of its recording, velocities scaled by 1 / speed_scale."""
+    root, _ = recorded
+    recordings = sorted((root / "rec").glob("*.mcap"))
+    label(recordings, root / "ds_plain", progress=False)
+    plain = LabelledDataset.open(root / "ds_plain")
+    manifest = label(recordings, root / "ds_fast", progress=False, retime_speed=1.0)
+    assert manifest["retime_speed"] == 1.0
+    scales = [float(m["speed_scale"]) for m in manifest["recording_metadata"]]
+    assert all(0.8 <= x < 1.0 for x in scales), scales
+    ds = LabelledDataset.open(root / "ds_fast")
+    gt, _ = truth_labels(ds, span_of=lambda ri: ds.horizon_s / scales[ri])
+    err = np.linalg.norm(ds.arrays["positions"] - gt, axis=-1)
+    assert err.mean() <= 0.05, err.mean()
+    v0 = ds.arrays["velocities"][:, 0]
+    np.testing.assert_allclose(np.linalg.norm(v0, axis=1), ds.arrays["speed"], rtol=1e-3, atol=1e-3)
+    # the same frames reach further, so fewer of them have the longer span covered
+    assert len(ds) < len(plain)
+    reach = np.linalg.norm(ds.arrays["positions"][:, -1], axis=-1).mean()
+    assert reach > 1.05 * np.linalg.norm(plain.arrays["positions"][:, -1], axis=-1).mean()
+
+
+def test_retiming_needs_the_speed_scale() -> None:
+    from training.label import retime_factor
+
+    assert retime_factor({"speed_scale": "0.8"}, 1.0) == pytest.approx(1.25)
+    assert retime_factor({}, None) == 1.0
+    with pytest.raises(UsageError, match="speed_scale in the recording's metadata"):
+        retime_factor({}, 1.0, "x.mcap")
+    with pytest.raises(UsageError, match="not positive"):
+        retime_factor({"speed_scale": "0"}, 1.0, "x.mcap")
 
 
 def test_label_errors(tmp_path):
