@@ -17,6 +17,8 @@ import threading
 import time
 from collections.abc import Callable
 
+from protocol.zenoh_config import ZenohSettings
+
 log = logging.getLogger("deepracing.zenoh")
 
 # How long one open of the fresh session waits for the router before it starts over. Within an open,
@@ -26,9 +28,9 @@ log = logging.getLogger("deepracing.zenoh")
 RENEWAL_OPEN_MS = 5000
 
 
-def fresh_session_opener(zenoh_settings) -> Callable[[], object] | None:
-    """How a role opens a session like its own for a renewal (``protocol.zenoh_config.ZenohSettings``);
-    None in peer mode, where there is no router link to renew."""
+def fresh_session_opener(zenoh_settings: ZenohSettings) -> Callable[[], object] | None:
+    """How a role opens a session like its own for a renewal; None in peer mode, where there is no
+    router link to renew."""
     if zenoh_settings.effective_mode != "client":
         return None
     import zenoh

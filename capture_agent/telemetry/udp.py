@@ -12,8 +12,8 @@ two clocks read at receipt. Elsewhere (or with ``kernel_timestamps=False``) the 
 ``now_ns()`` right after ``recvfrom_into`` returns.
 
 The wall clock may be slewed or stepped (NTP, a hypervisor's time sync) while datagrams wait in
-the queue: those stamped before the adjustment and converted after it land off by the adjustment,
-and a CI host once stepped its clock by 0.3 ms mid-burst so that later datagrams read earlier. The
+the queue: those stamped before the adjustment and converted after it land off by the adjustment
+(on a CI host, ten datagrams of a burst read 0.3–0.5 ms later than the thirteen after them). The
 receive queue is FIFO, so arrival times never go back in queue order: a stamp is never earlier
 than the one before it (``arrival_stamp``).
 """
