@@ -132,6 +132,20 @@ class Simulator:
         other._lap_times = list(self._lap_times)
         return other
 
+    def set_speed(self, speed: float) -> SimState:
+        """Put the car at ``speed`` m/s on the path it is on now: velocity and yaw rate scaled together
+        (same heading, slip angle and path curvature). For a fork only: the DAgger labeller uses it
+        to ask what the expert would drive from here at the expert's own pace."""
+        st = self.vehicle.state
+        speed = max(0.0, float(speed))
+        if st.speed > 0.1:
+            f = speed / st.speed
+            st.vx, st.vy, st.r = st.vx * f, st.vy * f, st.r * f
+        else:  # standing: along the heading, no slip, no rotation
+            st.vx, st.vy, st.r = speed, 0.0, 0.0
+        self._state = self._snapshot()
+        return self._state
+
     # ------------------------------------------------------------------ read-outs
 
     @property

@@ -140,6 +140,13 @@ def register(subparsers) -> None:
         "--takeover", type=nonneg_float, default=0.5, help="m outside the limits at which the expert takes over"
     )
     p.add_argument("--val-sessions", type=nonneg_int, default=1, help="sessions held out for validation")
+    p.add_argument(
+        "--label-speed",
+        choices=("current", "expert"),
+        default="current",
+        help="the labels' pace: the expert driving on from the car's own speed (current, default) or from "
+        "the expert's target speed at that point (expert: a slow model still learns the expert's pace)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_dagger)
 
@@ -229,7 +236,7 @@ def _dagger(args) -> int:
         checkpoint=args.checkpoint, out=args.out, track=args.track, sessions=args.sessions, seconds=args.seconds,
         seed=args.seed, speed_min=args.speed_min, speed_max=args.speed_max, expert_share=args.expert_share,
         takeover_m=args.takeover, val_sessions=args.val_sessions, colour_jitter=args.colour_jitter,
-        looks=args.looks, progress=not args.no_progress,
+        looks=args.looks, label_speed=args.label_speed, progress=not args.no_progress,
     )  # fmt: skip
     manifest = dagger(cfg)
     rows = manifest["recording_metadata"]

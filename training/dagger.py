@@ -26,6 +26,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
 from protocol.errors import UsageError
 
+LabelSpeed = Literal["current", "expert"]
+
 
 class DaggerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -50,6 +52,11 @@ class DaggerConfig(BaseModel):
     gamma_s: float = DEFAULT_GAMMA_S
     min_lookahead_m: float = 6.0
     speed_scale: float = DEFAULT_SPEED_SCALE
+    label_speed: LabelSpeed = Field(
+        default="current",
+        description="the labels' pace: current (the expert from the car's own speed) or expert (from the "
+        "expert's target speed at that point: a slow model still learns the expert's pace)",
+    )
     progress: bool = True
 
 
@@ -61,15 +68,27 @@ def session_look(cfg: DaggerConfig, index: int) -> dict:
     return draw_session_look(rng, cfg.speed_min, cfg.speed_max, cfg.colour_jitter)
 
 
-def expert_label(sim, expert, horizon_s: float, num_points: int) -> dict[str, np.ndarray]:
+def expert_label(
+    sim, expert, horizon_s: float, num_points: int, label_speed: LabelSpeed = "current"
+) -> dict[str, np.ndarray]:
     """What the expert would drive from the world as it is now: positions and velocities (K, 2) in
-    the ego frame at this instant (x forward, y left, origin the car), the expert's command now."""
+    the ego frame at this instant (x forward, y left, origin the car), the expert's command now.
+
+    ``label_speed="expert"``: the fork's car is first put at the expert's target speed for this
+    point (same pose and path curvature), so the label is the path at the expert's pace. With the
+    car's own speed a slow model is taught its own pace: from 67 m/s on a straight the expert gains
+    ~2 m/s in the lookahead's 0.6 s, and a model that reads its place from the image, not its
+    speed, learns "≈ 68 here" instead of the expert's 85 (measured on the built-in circuit).
+    """
     from scipy.interpolate import CubicSpline
 
     st = sim.state
     ahead = sim.fork()
     expert.reset()
     command = expert.control(st)
+    if label_speed == "expert":
+        st = ahead.set_speed(expert.target_speed(st))
+        expert.reset()
     frames = math.ceil(horizon_s / sim.dt) + 1
     t = np.empty(frames + 1)
     xz = np.empty((frames + 1, 2))
@@ -131,7 +150,7 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     block = max(1, round(frame_rate))
     for step in range(steps):
         img = sim.render(md.image_width, md.image_height)
-        label = expert_label(sim, labeller, md.horizon_s, k_points)
+        label = expert_label(sim, labeller, md.horizon_s, k_points, cfg.label_speed)
         for key, val in (("frames", img), ("speed", st.speed), ("time", st.time), ("segment", segment)):
             out[key].append(val)
         for key in ("positions", "velocities", "controls"):
@@ -219,6 +238,7 @@ def dagger(cfg: DaggerConfig) -> dict:
         "name": Path(cfg.out).name,
         "source": "deepracing dagger",
         "policy": str(cfg.checkpoint),
+        "label_speed": cfg.label_speed,
         "recordings": names,
         "recording_frames": [len(p["arrays"]["speed"]) for p in per],
         "recording_metadata": [p["summary"] for p in per],

@@ -46,6 +46,28 @@ def test_fork_label_is_the_path_the_expert_then_drives():
     assert abs(speed[-1] - st.speed) < 0.5
 
 
+def test_expert_paced_label_starts_at_the_experts_target_speed():
+    """A car well below the expert's pace on a straight: the current-pace label gains a few m/s in
+    1.4 s, the expert-paced one starts at the expert's target and its path leaves in the same direction."""
+    sim = Simulator(SimConfig(), seed=1)
+    expert = ExpertDriver(sim.track, sim.config.vehicle)
+    st = sim.reset(progress=300.0, speed=45.0)
+    for _ in range(10):
+        st = sim.step(*expert.control(st))
+    target = ExpertDriver(sim.track, sim.config.vehicle).target_speed(st)
+    assert target > st.speed + 20  # the premise: a slow car on a fast piece of track
+    own = expert_label(sim, ExpertDriver(sim.track, sim.config.vehicle), 1.4, 60)
+    paced = expert_label(sim, ExpertDriver(sim.track, sim.config.vehicle), 1.4, 60, "expert")
+    assert sim.state.speed == st.speed  # labelling never moves the world
+    assert np.linalg.norm(own["velocities"][0]) == pytest.approx(st.speed, abs=0.05)
+    assert np.linalg.norm(paced["velocities"][0]) == pytest.approx(target, abs=0.05)
+    assert np.linalg.norm(own["velocities"][-1]) < target - 15  # the expert gains only ~13 m/s from here
+    assert np.linalg.norm(paced["positions"][-1]) > 1.3 * np.linalg.norm(own["positions"][-1])
+    heading = [p["positions"][5] / np.linalg.norm(p["positions"][5]) for p in (own, paced)]
+    assert float(heading[0] @ heading[1]) > 0.999
+    assert np.array_equal(paced["controls"], own["controls"])  # the command is for the car as it is
+
+
 def test_concat_frames_reads_like_one_array():
     rng = np.random.default_rng(0)
     a, b = rng.integers(0, 255, (7, 2, 3, 3), np.uint8), rng.integers(0, 255, (5, 2, 3, 3), np.uint8)
