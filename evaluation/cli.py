@@ -46,6 +46,7 @@ def register(subparsers) -> None:
         help="scale of the predicted curve's speed (default the controller's)",
     )  # fmt: skip
     p.add_argument("--min-lookahead", type=nonneg_float, default=6.0, help="shortest pure-pursuit lookahead (m)")
+    p.add_argument("--max-lookahead", type=positive_float, default=80.0, help="longest pure-pursuit lookahead (m)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], default="bangbang", help="the controller's speed law")
     p.add_argument(
         "--out",
@@ -105,8 +106,8 @@ def _closedloop(args) -> int:
     cfg = ClosedLoopConfig(
         **knobs, checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, out=args.out, seed=args.seed,
-        min_lookahead_m=args.min_lookahead, speed_law=args.speed_law, threads=args.threads,
-        looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure, progress=not args.no_progress,
+        min_lookahead_m=args.min_lookahead, max_lookahead_m=args.max_lookahead, speed_law=args.speed_law,
+        threads=args.threads, looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure, progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))

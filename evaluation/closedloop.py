@@ -38,6 +38,7 @@ class ClosedLoopConfig(BaseModel):
     frame_rate: float | None = None
     gamma_s: float = Field(default=DEFAULT_GAMMA_S, gt=0)
     min_lookahead_m: float = 6.0
+    max_lookahead_m: float = Field(default=80.0, gt=0)
     speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0)
     speed_law: Literal["bangbang", "pi"] = "bangbang"
     crash_m: float = 8.0
@@ -69,6 +70,7 @@ class TrajectoryPilot:
             PursuitParams.from_settings(settings),
             gamma=cfg.gamma_s,
             min_lookahead_m=cfg.min_lookahead_m,
+            max_lookahead_m=cfg.max_lookahead_m,
             speed_scale=cfg.speed_scale,
             wheelbase_m=vehicle.wheelbase_m,
             max_steer_rad=vehicle.max_steer_rad,
@@ -174,6 +176,8 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
 
     if not cfg.checkpoint.exists():
         raise UsageError(f"checkpoint {cfg.checkpoint} does not exist")
+    if cfg.max_lookahead_m < cfg.min_lookahead_m:
+        raise UsageError(f"--max-lookahead {cfg.max_lookahead_m} is shorter than --min-lookahead {cfg.min_lookahead_m}")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     model = load_checkpoint(cfg.checkpoint)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from tests.launcher.cli_helpers import assert_usage_error, run_cli
@@ -35,10 +37,28 @@ def test_a_missing_checkpoint(tmp_path):
         (("--seed", "x"), ("--seed", "invalid int value")),
         (("--max-seconds", "-1"), ("--max-seconds", "positive number")),
         (("--gamma", "nan"), ("--gamma", "finite")),
+        (("--max-lookahead", "0"), ("--max-lookahead", "positive number")),
     ],
 )
 def test_bad_numbers_name_the_flag(tmp_path, args, needles):
     assert_usage_error(run_cli("evaluate-closedloop", str(tmp_path / "m.pt"), *args), *needles)
+
+
+def test_a_lookahead_range_that_is_empty(tmp_path):
+    shipped = Path(__file__).resolve().parents[2] / "inference_server" / "checkpoints" / "bezier_no3d.pt"
+    r = run_cli("evaluate-closedloop", str(shipped), "--max-lookahead", "4", "--out", str(tmp_path / "o"))
+    assert_usage_error(r, "--max-lookahead 4.0", "--min-lookahead 6.0")
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_lookahead_range_reaches_the_controller():
+    from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot
+    from inference_server.models.base import ModelMetadata
+    from simulator.vehicle import VehicleConfig
+
+    cfg = ClosedLoopConfig(checkpoint=Path("unused.pt"), min_lookahead_m=8.0, max_lookahead_m=30.0)
+    p = TrajectoryPilot(ModelMetadata(architecture="bezier", output="bezier"), VehicleConfig(), cfg).params
+    assert (p.min_lookahead_m, p.max_lookahead_m) == (8.0, 30.0)
 
 
 def test_openloop_random_bytes_checkpoint_against_a_missing_dataset(tmp_path):
