@@ -107,7 +107,8 @@ def _closedloop(args) -> int:
         **knobs, checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, out=args.out, seed=args.seed,
         min_lookahead_m=args.min_lookahead, max_lookahead_m=args.max_lookahead, speed_law=args.speed_law,
-        threads=args.threads, looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure, progress=not args.no_progress,
+        threads=args.threads, looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure,
+        progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))

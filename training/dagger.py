@@ -78,7 +78,7 @@ def expert_label(
     point (same pose and path curvature), so the label is the path at the expert's pace. With the
     car's own speed a slow model is taught its own pace: from 67 m/s on a straight the expert gains
     ~2 m/s in the lookahead's 0.6 s, and a model that reads its place from the image, not its
-    speed, learns "≈ 68 here" instead of the expert's 85 (measured on the built-in circuit).
+    speed, learns "≈ 68 here" where the expert reaches 83 (measured on the built-in circuit).
     """
     from scipy.interpolate import CubicSpline
 
