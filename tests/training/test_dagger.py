@@ -120,3 +120,20 @@ def test_dagger_refuses_bad_input(tmp_path):
     if SHIPPED.is_file():
         with pytest.raises(UsageError, match="no training session"):
             dagger(DaggerConfig(checkpoint=SHIPPED, out=tmp_path / "o", sessions=1, val_sessions=1, progress=False))
+
+
+def test_dagger_cli_writes_expert_paced_labels(tmp_path):
+    from tests.launcher.cli_helpers import run_cli
+
+    out = tmp_path / "paced"
+    r = run_cli(
+        "dagger", str(SHIPPED), "--out", str(out), "--sessions", "1", "--val-sessions", "0", "--seconds", "0.5",
+        "--speed-min", "1.0", "--label-speed", "expert", "--no-progress",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["label_speed"] == "expert"
+    ds = LabelledDataset.open(out)
+    start = np.linalg.norm(ds.arrays["velocities"][:, 0], axis=1)
+    # the session starts at 40 m/s on a piece of the circuit the expert takes faster: the labels start at its pace
+    assert np.all(np.abs(start - ds.arrays["speed"]) > 1.0)
