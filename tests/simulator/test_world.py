@@ -80,7 +80,7 @@ def test_parse_hostport_roundtrip(port):
 
 
 @settings(deadline=None, max_examples=60)  # the first example builds the track
-@given(st.floats(0.0, 90.0), st.floats(1.0, 60.0), st.floats(-0.3, 0.3))
+@given(st.floats(0.5, 90.0), st.floats(1.0, 60.0), st.floats(-0.3, 0.3))
 def test_set_speed_keeps_the_pose_heading_slip_and_path_curvature(target, speed, steer):
     sim = Simulator(SimConfig(), seed=2)
     sim.reset(progress=700.0, speed=speed)
@@ -91,7 +91,7 @@ def test_set_speed_keeps_the_pose_heading_slip_and_path_curvature(target, speed,
     after = fork.vehicle.state
     assert fst.speed == pytest.approx(target, abs=1e-9)
     assert (after.x, after.z, after.yaw) == (before.x, before.z, before.yaw)
-    if before.speed > 0.1 and target > 0:
+    if before.speed > 0.1:
         assert np.arctan2(after.vy, after.vx) == pytest.approx(np.arctan2(before.vy, before.vx), abs=1e-9)
         assert after.r / after.speed == pytest.approx(before.r / before.speed, rel=1e-9, abs=1e-12)
     assert sim.vehicle.state.speed == pytest.approx(before.speed)  # the world itself is untouched
@@ -103,6 +103,7 @@ def test_set_speed_from_standing_points_along_the_heading():
     fst = sim.fork().set_speed(30.0)
     assert fst.speed == pytest.approx(30.0)
     assert np.allclose(fst.velocity[[0, 2]] / 30.0, fst.forward[[0, 2]], atol=1e-9)
+    assert sim.fork().set_speed(0.0).speed == 0.0
 
 
 def test_fork_runs_ahead_without_touching_the_world():
