@@ -46,7 +46,12 @@ def register(subparsers) -> None:
         help="scale of the predicted curve's speed (default the controller's)",
     )  # fmt: skip
     p.add_argument("--min-lookahead", type=nonneg_float, default=6.0, help="shortest pure-pursuit lookahead (m)")
-    p.add_argument("--max-lookahead", type=positive_float, default=80.0, help="longest pure-pursuit lookahead (m)")
+    p.add_argument(
+        "--max-lookahead",
+        type=positive_float,
+        default=None,
+        help="longest pure-pursuit lookahead (m; default the controller's)",
+    )
     p.add_argument("--speed-law", choices=["bangbang", "pi"], default="bangbang", help="the controller's speed law")
     p.add_argument(
         "--out",
@@ -102,11 +107,19 @@ def _closedloop(args) -> int:
 
     from evaluation.closedloop import ClosedLoopConfig, evaluate_closedloop
 
-    knobs = {k: v for k, v in (("gamma_s", args.gamma), ("speed_scale", args.speed_scale)) if v is not None}
+    knobs = {
+        k: v
+        for k, v in (
+            ("gamma_s", args.gamma),
+            ("speed_scale", args.speed_scale),
+            ("max_lookahead_m", args.max_lookahead),
+        )
+        if v is not None
+    }
     cfg = ClosedLoopConfig(
         **knobs, checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, out=args.out, seed=args.seed,
-        min_lookahead_m=args.min_lookahead, max_lookahead_m=args.max_lookahead, speed_law=args.speed_law,
+        min_lookahead_m=args.min_lookahead, speed_law=args.speed_law,
         threads=args.threads, looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure,
         progress=not args.no_progress,
     )  # fmt: skip

@@ -22,7 +22,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE, PursuitParams
 from protocol.errors import UsageError
 
 
@@ -38,7 +38,7 @@ class ClosedLoopConfig(BaseModel):
     frame_rate: float | None = None
     gamma_s: float = Field(default=DEFAULT_GAMMA_S, gt=0)
     min_lookahead_m: float = 6.0
-    max_lookahead_m: float = Field(default=80.0, gt=0)
+    max_lookahead_m: float = Field(default=PursuitParams.max_lookahead_m, gt=0)
     speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0)
     speed_law: Literal["bangbang", "pi"] = "bangbang"
     crash_m: float = 8.0
@@ -62,7 +62,6 @@ class TrajectoryPilot:
 
         from controller.config import ControllerSettings
         from controller.node import make_speed_law
-        from controller.pure_pursuit_control import PursuitParams
 
         settings = ControllerSettings(speed_law=cfg.speed_law)
         self.md = metadata

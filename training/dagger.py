@@ -88,7 +88,6 @@ def expert_label(
     command = expert.control(st)
     if label_speed == "expert":
         st = ahead.set_speed(expert.target_speed(st))
-        expert.reset()
     frames = math.ceil(horizon_s / sim.dt) + 1
     t = np.empty(frames + 1)
     xz = np.empty((frames + 1, 2))
