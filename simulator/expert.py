@@ -36,6 +36,9 @@ class ExpertConfig(BaseModel):
     steer_gain: float = Field(1.0, gt=0, description="multiplies the pure-pursuit angle")
     error_lookahead: float = Field(4.0, ge=0, description="extra lookahead per metre off the line (beyond 0.5 m)")
     slip_margin: float = Field(1.0, gt=0, description="steering limit: kinematic angle + this × peak slip angle")
+    line_margin_m: float = Field(
+        0.0, ge=0, le=3.0, description="follow a racing line kept this much further inside the limits (m)"
+    )
 
 
 def speed_profile(
@@ -87,7 +90,8 @@ class ExpertDriver:
         self.vehicle = vehicle or VehicleConfig()
         self.config = config or ExpertConfig()
         c = self.config
-        rl = track.raceline
+        rl = track.inset_raceline(c.line_margin_m)
+        self.line = rl
         self.line_xy = rl.offset(c.lateral_offset_m) if c.lateral_offset_m else rl.xy.copy()
         self.profile = speed_profile(rl, self.vehicle, c.grip_fraction, c.brake_fraction) * c.speed_scale
         self.ds = rl.ds
@@ -111,13 +115,13 @@ class ExpertDriver:
     def _nearest(self, xz: np.ndarray) -> int:
         n = len(self.line_xy)
         if self._idx is None:
-            i = int(self.track.raceline.project(xz[None])[2][0])
+            i = int(self.line.project(xz[None])[2][0])
         else:
             window = (self._idx + np.arange(-20, 80)) % n
             d = np.sum((self.line_xy[window] - xz) ** 2, axis=1)
             i = int(window[int(np.argmin(d))])
             if d.min() > 30.0**2:  # lost (teleported): global search
-                i = int(self.track.raceline.project(xz[None])[2][0])
+                i = int(self.line.project(xz[None])[2][0])
         self._idx = i
         return i
 

@@ -103,6 +103,7 @@ class Track:
         self.right_limit = self.centre.offset(-self.w_right)
         # Arc length along the racing line ↔ centre-line progress, for speed profiles and the expert.
         self.raceline_progress = self.centre.project(self.raceline.xy)[0]
+        self._inset_lines: dict[float, ClosedCurve] = {}
 
     @property
     def length(self) -> float:
@@ -125,6 +126,23 @@ class Track:
         _, lat, idx = self.centre.project(points)
         out = np.maximum(lat + margin - self.w_left[idx], -lat + margin - self.w_right[idx])
         return np.maximum(out, 0.0)
+
+    def inset_raceline(self, extra_margin_m: float) -> ClosedCurve:
+        """The racing line kept ``extra_margin_m`` further inside the limits: the line to teach a
+        driver whose own path error would eat the racing line's margin. Even perfect predictions
+        through the model's controller leave only ~0.15 m at the built-in circuit's fast exits,
+        where learned models run 0.1–0.5 m wide. Computed lines are recomputed with the larger
+        margin; lines from a file are pushed inside."""
+        if extra_margin_m <= 0:
+            return self.raceline
+        if extra_margin_m not in self._inset_lines:
+            margin = RACELINE_MARGIN + extra_margin_m
+            if self.raceline_source == "computed":
+                line = min_curvature_line(self.centre, self.w_left, self.w_right, margin)
+            else:
+                line = line_from_points(self.centre, self.raceline.xy, self.w_left, self.w_right, margin)[0]
+            self._inset_lines[extra_margin_m] = line
+        return self._inset_lines[extra_margin_m]
 
     def raceline_distance(self, points: np.ndarray) -> np.ndarray:
         return self.raceline.distance(points)

@@ -147,6 +147,13 @@ def register(subparsers) -> None:
         help="the labels' pace: the expert driving on from the car's own speed (current, default) or from "
         "the expert's target speed at that point (expert: a slow model still learns the expert's pace)",
     )
+    p.add_argument(
+        "--label-margin",
+        type=nonneg_float,
+        default=0.0,
+        help="m further inside the limits than the racing line for the expert's line (labels, takeovers; "
+        "default 0): room for the model's own path error",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_dagger)
 
@@ -236,7 +243,8 @@ def _dagger(args) -> int:
         checkpoint=args.checkpoint, out=args.out, track=args.track, sessions=args.sessions, seconds=args.seconds,
         seed=args.seed, speed_min=args.speed_min, speed_max=args.speed_max, expert_share=args.expert_share,
         takeover_m=args.takeover, val_sessions=args.val_sessions, colour_jitter=args.colour_jitter,
-        looks=args.looks, label_speed=args.label_speed, progress=not args.no_progress,
+        looks=args.looks, label_speed=args.label_speed, label_margin_m=args.label_margin,
+        progress=not args.no_progress,
     )  # fmt: skip
     manifest = dagger(cfg)
     rows = manifest["recording_metadata"]

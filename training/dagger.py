@@ -57,6 +57,13 @@ class DaggerConfig(BaseModel):
         description="the labels' pace: current (the expert from the car's own speed) or expert (from the "
         "expert's target speed at that point: a slow model still learns the expert's pace)",
     )
+    label_margin_m: float = Field(
+        default=0.0,
+        ge=0,
+        le=3.0,
+        description="the expert (labels, takeovers) follows a racing line kept this much further inside the "
+        "limits: room for the model's own path error",
+    )
     progress: bool = True
 
 
@@ -125,7 +132,7 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     look = draw_look(cfg.looks, var["sim_seed"], brightness=var["brightness"], colour_jitter=var["colour_jitter"])
     frame_rate = float(md.extra.get("frame_rate_hz", 60.0))
     sim = Simulator(SimConfig(track=cfg.track, frame_rate=frame_rate, look=look), seed=var["sim_seed"], track=track)
-    expert_cfg = ExpertConfig(speed_scale=var["speed_scale"])
+    expert_cfg = ExpertConfig(speed_scale=var["speed_scale"], line_margin_m=cfg.label_margin_m)
     driver = ExpertDriver(track, sim.config.vehicle, expert_cfg)  # takes the wheel on takeovers
     labeller = ExpertDriver(track, sim.config.vehicle, expert_cfg)  # drives the forks
     pilot = TrajectoryPilot(
@@ -238,6 +245,7 @@ def dagger(cfg: DaggerConfig) -> dict:
         "source": "deepracing dagger",
         "policy": str(cfg.checkpoint),
         "label_speed": cfg.label_speed,
+        "label_margin_m": cfg.label_margin_m,
         "recordings": names,
         "recording_frames": [len(p["arrays"]["speed"]) for p in per],
         "recording_metadata": [p["summary"] for p in per],

@@ -66,6 +66,31 @@ def test_lateral_offset_and_speed_scale():
     assert st.speed < 0.85 * 90
 
 
+def _closest_approach(sim: Simulator, expert: ExpertDriver, progress: float, seconds: float) -> float:
+    """The least room (m) the car's footprint leaves to a limit over ``seconds`` of driving."""
+    tr = sim.track
+    st = sim.reset(progress=progress, speed=None)
+    expert.reset()
+    room = np.inf
+    for _ in range(round(seconds / sim.dt)):
+        st = sim.step(*expert.control(st))
+        _, lat, idx = tr.centre.project(sim.footprint(st))
+        room = min(room, float(np.min(np.minimum(tr.w_left[idx] - lat, lat + tr.w_right[idx]))))
+    return room
+
+
+def test_inset_line_leaves_room_at_the_fast_exits():
+    """Through the built-in circuit's fast esses (900–1650 m, where learned models run wide) the
+    racing line leaves the footprint a few tenths; the line 1 m further in leaves that much more."""
+    sim = Simulator(seed=0)
+    base = _closest_approach(sim, ExpertDriver(sim.track, sim.config.vehicle), 900.0, 10.0)
+    inset = ExpertDriver(sim.track, sim.config.vehicle, ExpertConfig(line_margin_m=1.0))
+    assert inset.line is sim.track.inset_raceline(1.0)
+    room = _closest_approach(sim, inset, 900.0, 10.0)
+    assert 0.0 < base < 0.6
+    assert room > base + 0.7
+
+
 def test_recovers_from_perturbed_starts():
     sim = Simulator(seed=3)
     ex = ExpertDriver(sim.track, sim.config.vehicle)

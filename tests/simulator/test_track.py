@@ -154,6 +154,25 @@ def test_australia_trackfiles(australia_prefix):
     assert tr.height_at(s) == pytest.approx(pose["y"], abs=1.0)
 
 
+@pytest.mark.parametrize("spec", ["builtin", "Australia"])
+def test_inset_raceline_keeps_the_extra_margin(spec):
+    """Computed (built-in) and file (Australia) lines alike: the inset line stays ``extra`` further
+    inside the limits everywhere, where the racing line uses the whole margin somewhere. A file's
+    line is pushed and smoothed, which gives back up to ~12 cm (the racing line itself: 6 cm)."""
+    if spec != "builtin":
+        need(F1_TRACKS / f"{spec}_innerlimit.track")
+        spec = str(F1_TRACKS / spec)
+    tr = load_track(spec)
+    extra = 1.0
+    assert tr.inset_raceline(0.0) is tr.raceline
+    inset = tr.inset_raceline(extra)
+    assert tr.inset_raceline(extra) is inset  # computed once per track
+    assert tr.distance_outside(inset.xy, RACELINE_MARGIN + extra - 0.15).max() == 0.0
+    assert tr.distance_outside(tr.raceline.xy, RACELINE_MARGIN + extra - 0.15).max() > 0.5  # the premise
+    assert inset.length == pytest.approx(tr.raceline.length, rel=0.02)
+    assert np.abs(inset.curvature).max() < 1.5 * np.abs(tr.raceline.curvature).max()  # still a smooth line
+
+
 def test_tumftm_melbourne():
     need(TUMFTM / "Melbourne_track.csv")
     tr = load_track(str(TUMFTM / "Melbourne_track.csv"))

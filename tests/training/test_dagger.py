@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from protocol.errors import UsageError
-from simulator.expert import ExpertDriver
+from simulator.expert import ExpertConfig, ExpertDriver
+from simulator.track import RACELINE_MARGIN
 from simulator.world import SimConfig, Simulator
 from training.dagger import DaggerConfig, dagger, expert_label
 from training.dataset import ConcatFrames, LabelledDataset, synthetic_dataset
@@ -66,6 +67,33 @@ def test_expert_paced_label_starts_at_the_experts_target_speed():
     heading = [p["positions"][5] / np.linalg.norm(p["positions"][5]) for p in (own, paced)]
     assert float(heading[0] @ heading[1]) > 0.999
     assert np.array_equal(paced["controls"], own["controls"])  # the command is for the car as it is
+
+
+def test_inset_label_keeps_the_car_on_the_inset_line():
+    """A car driven on the line kept 1 m further inside, up to where the racing line rides close to
+    a limit: the inset expert's label keeps that room all through the horizon, the plain expert's
+    heads back out towards the limit."""
+    sim = Simulator(SimConfig(), seed=1)
+    tr = sim.track
+    s_line, lat_line, _ = tr.centre.project(tr.raceline.xy)
+    s_widest = float(s_line[np.argmax(np.abs(lat_line))])
+    inset = ExpertDriver(tr, sim.config.vehicle, ExpertConfig(line_margin_m=1.0))
+    st = sim.reset(progress=s_widest - 200.0, speed=None)
+    while tr.progress(st.xz[None])[0] < s_widest - 40.0:  # settle onto the inset line
+        st = sim.step(*inset.control(st))
+    labels = {
+        "plain": expert_label(sim, ExpertDriver(tr, sim.config.vehicle), 1.4, 60),
+        "inset": expert_label(sim, inset, 1.4, 60),
+    }
+    f = st.forward[[0, 2]]
+    back = np.stack([f, [f[1], -f[0]]])  # ego (forward, left) → world (x, z)
+    room = {}
+    for name, label in labels.items():  # the label's path in the world: distance to the nearer limit
+        _, lat, idx = tr.centre.project(st.xz + label["positions"] @ back)
+        room[name] = np.minimum(tr.w_left[idx] - lat, lat + tr.w_right[idx])
+    assert room["plain"].min() < RACELINE_MARGIN + 0.3  # the premise: the racing line rides close to a limit
+    assert room["inset"].min() > RACELINE_MARGIN + 1.0 - 0.3
+    assert np.linalg.norm(labels["inset"]["velocities"][0]) == pytest.approx(st.speed, abs=0.05)
 
 
 def test_concat_frames_reads_like_one_array():
@@ -128,11 +156,12 @@ def test_dagger_cli_writes_expert_paced_labels(tmp_path):
     out = tmp_path / "paced"
     r = run_cli(
         "dagger", str(SHIPPED), "--out", str(out), "--sessions", "1", "--val-sessions", "0", "--seconds", "0.5",
-        "--speed-min", "1.0", "--label-speed", "expert", "--no-progress",
+        "--speed-min", "1.0", "--label-speed", "expert", "--label-margin", "0.8", "--no-progress",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["label_speed"] == "expert"
+    assert manifest["label_margin_m"] == 0.8
     ds = LabelledDataset.open(out)
     start = np.linalg.norm(ds.arrays["velocities"][:, 0], axis=1)
     # the session starts at 40 m/s on a piece of the circuit the expert takes faster: the labels start at its pace
