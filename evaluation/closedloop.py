@@ -91,17 +91,48 @@ class TrajectoryPilot:
         return c.steer, c.throttle, c.brake
 
 
-def context_batch(window: list[np.ndarray], context_length: int):
-    """The newest C frames as a (1, C, H, W, 3) uint8 tensor; before C frames exist the oldest one
-    is repeated (a standing start looks the same for a few frames)."""
-    import torch
+class FeatureWindow:
+    """The model's window of the newest C frames, each frame encoded once, as the server's session
+    cache does it (before C frames exist the oldest is repeated: a standing start looks the same
+    for a few frames). The per-frame CNN is nearly all of a 2D model's cost (one frame 32 ms of 138 ms
+    for the whole window, bezier_no3d on one loaded core), so a lockstep lap and a DAgger
+    session cost one frame's CNN per prediction instead of C."""
 
-    pad = [window[0]] * (context_length - len(window))
-    return torch.from_numpy(np.stack(pad + window[-context_length:])[None])
+    def __init__(self, model, context_length: int):
+        self.model = model
+        self.c = context_length
+        self._frames: list = []  # normalised (1, 1, 3, H, W): the 3D branch reads the pixels
+        self._features: list = []  # (1, F) each, None until a prediction needs it
+
+    def clear(self) -> None:
+        self._frames.clear()
+        self._features.clear()
+
+    def add(self, image) -> None:
+        """The newest (H, W, 3) uint8 frame; encoded only when a prediction needs it."""
+        import torch
+
+        self._frames.append(self.model.normalise(torch.from_numpy(image[None, None])))
+        self._features.append(None)
+        del self._frames[: -self.c], self._features[: -self.c]
+
+    def predict(self) -> np.ndarray:
+        """The model's output for the window, as numpy."""
+        import torch
+
+        with torch.no_grad():
+            todo = [i for i, f in enumerate(self._features) if f is None]
+            if todo:
+                new = self.model.encode_frames(torch.cat([self._frames[i][0] for i in todo]))
+                for j, i in enumerate(todo):
+                    self._features[i] = new[j : j + 1]
+            pad = self.c - len(self._frames)
+            frames = torch.cat([self._frames[0]] * pad + self._frames, dim=1)
+            features = torch.stack([self._features[0]] * pad + self._features, dim=1)
+            return self.model.head(features, frames)[0].numpy()
 
 
 def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
-    import torch
 
     from simulator.looks import session_look
     from simulator.metrics import ClosedLoopMetrics
@@ -121,8 +152,7 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     # counting from the first pose stopped the run on the simulator's count with the report's last
     # lap still that far short)
     metrics = ClosedLoopMetrics(track, vcfg.length_m, vcfg.width_m, origin_s=0.0)
-    c = md.context_length
-    window: list[np.ndarray] = []
+    window = FeatureWindow(model, md.context_length)
     cmd = (0.0, 0.0, 0.0)
     steps = round(cfg.max_seconds * cfg.sim_rate)
     crashed = False
@@ -133,12 +163,9 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     for step in range(steps):
         if step % k == 0:
             img = sim.render(md.image_width, md.image_height)
-            window.append(img)
-            del window[:-c]
-            x = context_batch(window, c)
+            window.add(img)
             t0 = time.perf_counter()
-            with torch.no_grad():
-                out = model(model.normalise(x))[0].numpy()
+            out = window.predict()
             model_ms.append((time.perf_counter() - t0) * 1e3)
             cmd = pilot.control(out, st.speed, st.yaw_rate, k / cfg.sim_rate)
         st = sim.step(*cmd)

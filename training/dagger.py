@@ -117,9 +117,8 @@ def expert_label(
 
 def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     """One session of model driving with expert labels; returns its arrays and summary."""
-    import torch
 
-    from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot, context_batch
+    from evaluation.closedloop import ClosedLoopConfig, FeatureWindow, TrajectoryPilot
     from simulator.expert import ExpertConfig, ExpertDriver
     from simulator.looks import look_metadata
     from simulator.looks import session_look as draw_look
@@ -144,9 +143,9 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
         ),
     )  # fmt: skip
     rng = np.random.default_rng([cfg.seed, index, 13])
-    c, k_points = md.context_length, md.num_waypoints
+    k_points = md.num_waypoints
     st = sim.reset(progress=var["start_fraction"] * track.length, speed=None)
-    window: list[np.ndarray] = []
+    window = FeatureWindow(model, md.context_length)
     out: dict[str, list] = {
         k: [] for k in ("frames", "positions", "velocities", "controls", "speed", "time", "segment")
     }
@@ -161,15 +160,13 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
             out[key].append(val)
         for key in ("positions", "velocities", "controls"):
             out[key].append(label[key])
-        window.append(img)
-        del window[:-c]
+        window.add(img)
         if step % block == 0:
             block_expert = bool(rng.random() < cfg.expert_share)
         if block_expert or st.time < expert_until:
             cmd = driver.control(st)
         else:
-            with torch.no_grad():
-                pred = model(model.normalise(context_batch(window, c)))[0].numpy()
+            pred = window.predict()
             cmd = pilot.control(pred, st.speed, st.yaw_rate, 1.0 / frame_rate)
             model_frames += 1
         st = sim.step(*cmd)

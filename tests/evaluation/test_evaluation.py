@@ -227,3 +227,31 @@ def test_longevity_ends_each_run_at_its_first_boundary_failure(tmp_path):
     assert "laps_before_failure" not in plain["summary"]
     report = json.loads((tmp_path / "lon" / "report.json").read_text())
     assert report["config"]["until_failure"] is True
+
+
+@pytest.mark.parametrize("name", ["pilotnet", "cnn_lstm", "bezier_no3d", "bezier", "bezier_stream3d"])
+def test_feature_window_equals_the_whole_window_forward(name):
+    """Each frame encoded once, lazily (predictions on some frames only, as in DAgger's expert
+    blocks), padded at the start and after a clear: the same output as the model on the whole window."""
+    from evaluation.closedloop import FeatureWindow
+
+    extra = {"conv3d_width": 0.25} if name == "bezier" else {}
+    model = build_model(default_metadata(name, hidden_size=16, extra=extra)).eval()
+    md = model.metadata
+    c = md.context_length
+    rng = np.random.default_rng(7)
+    images = rng.integers(0, 256, (14, md.image_height, md.image_width, 3), dtype=np.uint8)
+    window, seen, compared = FeatureWindow(model, c), [], 0
+    for i, image in enumerate(images):
+        if i == 9:  # a reset: the window starts again
+            window.clear()
+            seen = []
+        window.add(image)
+        seen = [*seen, image][-c:]
+        if i % 3 == 1 or i in (0, 9):
+            whole = torch.from_numpy(np.stack([seen[0]] * (c - len(seen)) + seen)[None])
+            with torch.no_grad():
+                want = model(model.normalise(whole))[0].numpy()
+            np.testing.assert_allclose(window.predict(), want, rtol=1e-4, atol=1e-4)
+            compared += 1
+    assert compared == 7
