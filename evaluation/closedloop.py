@@ -133,7 +133,6 @@ class FeatureWindow:
 
 
 def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
-
     from simulator.looks import session_look
     from simulator.metrics import ClosedLoopMetrics
     from simulator.track import load_track

@@ -117,7 +117,6 @@ def expert_label(
 
 def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     """One session of model driving with expert labels; returns its arrays and summary."""
-
     from evaluation.closedloop import ClosedLoopConfig, FeatureWindow, TrajectoryPilot
     from simulator.expert import ExpertConfig, ExpertDriver
     from simulator.looks import look_metadata
