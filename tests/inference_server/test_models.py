@@ -148,7 +148,9 @@ def test_unknown_configuration():
         default_metadata("resnet")
 
 
-def _expert_windows(md, speed_scale: float, starts: int = 8, seconds: float = 2.5, every: int = 15):
+def _expert_windows(
+    md, speed_scale: float, line_margin_m: float = 0.0, starts: int = 8, seconds: float = 2.5, every: int = 15
+):
     """Freshly rendered expert driving on the built-in circuit: windows of C frames at the model's
     frame rate and size, each with the true future path over the horizon in the ego frame at the
     window's last frame, taken straight from the simulator's poses (x forward, y left = −right), and
@@ -166,7 +168,9 @@ def _expert_windows(md, speed_scale: float, starts: int = 8, seconds: float = 2.
     frames, paths, speeds = [], [], []
     for start in np.arange(starts) / starts:
         sim = Simulator(SimConfig(track="builtin", frame_rate=rate), seed=3)
-        expert = ExpertDriver(sim.track, sim.config.vehicle, ExpertConfig(speed_scale=speed_scale))
+        expert = ExpertDriver(
+            sim.track, sim.config.vehicle, ExpertConfig(speed_scale=speed_scale, line_margin_m=line_margin_m)
+        )
         st = sim.reset(progress=start * sim.track.length)
         st = sim.reset(progress=start * sim.track.length, speed=expert.target_speed(st))
         ends = set(range(2 * c, n - k_steps, every))
@@ -201,12 +205,10 @@ def test_shipped_checkpoint_predicts_the_experts_path_far_better_than_trivial_pr
     straight ahead at the car's true speed, and the mean of the true paths themselves.
 
     Three errors: ADE (point at the same time), lateral (its y part) and the path's shape (each
-    predicted point's distance to the driven path, whatever the time along it). The shape is what the
-    model gets right at every pace; its speed it underestimates at the expert's full pace (docs/models.md:
-    it drives at ≤ 62 m/s where the expert reaches 87), so the ADE is judged at 0.8 of the expert's
-    speed, the low end of what it was trained on, where it is ≈ right (ADE ≈ 4.9 m here; docs/models.md:
-    5.3 m on the validation split). At full pace (speed_scale 1.0) its ADE, ≈ 13 m, is worse than the
-    mean path's (≈ 10 m) while its shape error stays ≈ 0.9 m."""
+    predicted point's distance to the driven path, whatever the time along it). The expert drives as
+    the shipped v4 was taught (docs/models.md, "Inset-line labels"): at its own full pace, on the
+    racing line kept 1 m further inside the limits. (v3 was judged at 0.8 of the expert's pace on the
+    racing line itself, the pace it drove; v4 there overshoots the slower path: ADE 9.3 m, shape 2.9 m.)"""
     import math
     from pathlib import Path
 
@@ -221,7 +223,7 @@ def test_shipped_checkpoint_predicts_the_experts_path_far_better_than_trivial_pr
         md = model.metadata
         assert md.output == "bezier" and md.bezier_order is not None
         assert all(p.dtype == torch.float32 for p in model.parameters())
-        frames, truth, speed = _expert_windows(md, speed_scale=0.8)
+        frames, truth, speed = _expert_windows(md, speed_scale=1.0, line_margin_m=1.0)
         with torch.no_grad():
             cp = model(model.normalise(torch.from_numpy(frames))).numpy().astype(np.float64)
         n, k_steps = md.bezier_order, truth.shape[1] - 1
@@ -240,9 +242,9 @@ def test_shipped_checkpoint_predicts_the_experts_path_far_better_than_trivial_pr
             }
         print(f"{path.name} on {len(frames)} expert windows (m): {err}")
         model_err, trivial = err["model"], {k: min(err["straight"][k], err["mean"][k]) for k in err["model"]}
-        # here: model ADE 4.9, lateral 1.1, shape 0.56; the better trivial one 4.0, 2.6, 3.6. The ADE
-        # is judged against the mean path only: straight ahead is handed the true speed, which the
-        # model has to read from five frames, and on ADE it wins (4.0 m)
+        # here (v4): model ADE 2.8, lateral 1.3, shape 1.3; the better trivial one 6.4, 4.2, 5.9. The
+        # ADE is judged against the mean path only: straight ahead is handed the true speed, which the
+        # model has to read from five frames
         assert model_err["shape"] < 1.5 and model_err["shape"] < 0.3 * trivial["shape"], err
         assert model_err["lateral"] < 2.5 and model_err["lateral"] < 0.6 * trivial["lateral"], err
         assert model_err["ade"] < 7.0 and model_err["ade"] < 0.85 * err["mean"]["ade"], err
