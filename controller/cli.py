@@ -48,6 +48,15 @@ def register(subparsers) -> None:
     p.add_argument("--samples", type=positive_int, help="uniform samples of the predicted curve (default 60)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], help="bangbang (the paper's, default) or pi")
     p.add_argument("--speed-scale", type=float, help="multiplies the curve's reference speed (default 1)")
+    p.add_argument(
+        "--speed-reference",
+        choices=["lookahead", "preview"],
+        help="where the reference speed is read: lookahead (the paper's: the steering lookahead point) or "
+        "preview (--speed-preview seconds after the car's place on the curve)",
+    )
+    p.add_argument(
+        "--speed-preview", type=float, dest="speed_preview_s", help="reference speed preview time, s (default 0.1)"
+    )
     p.add_argument("--stale-ms", type=float, dest="stale_after_ms", help="prediction age limit (default 100 ms)")
     p.add_argument("--safe-brake", type=float, help="brake of the safe command (default 0.5)")
     p.add_argument(
@@ -110,6 +119,8 @@ _FLAGS = (
     "samples",
     "speed_law",
     "speed_scale",
+    "speed_reference",
+    "speed_preview_s",
     "stale_after_ms",
     "safe_brake",
     "age_reference",

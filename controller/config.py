@@ -11,7 +11,12 @@ from typing import Any, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
+from controller.pure_pursuit_control import (
+    DEFAULT_GAMMA_S,
+    DEFAULT_SPEED_PREVIEW_S,
+    DEFAULT_SPEED_REFERENCE,
+    DEFAULT_SPEED_SCALE,
+)
 from protocol import keys
 from protocol.settings import LayeredSettings
 from protocol.zenoh_config import ZenohSettings
@@ -41,6 +46,14 @@ class ControllerSettings(LayeredSettings):
         default="bangbang", description="bangbang: the paper's full throttle / full brake; pi: PI + feed-forward"
     )
     speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0, description="multiplies the curve's reference speed")
+    speed_reference: Literal["lookahead", "preview"] = Field(
+        default=DEFAULT_SPEED_REFERENCE,
+        description="where the reference speed is read: lookahead = at the steering lookahead point (the paper), "
+        "preview = speed_preview_s after the car's place on the curve",
+    )
+    speed_preview_s: float = Field(
+        default=DEFAULT_SPEED_PREVIEW_S, ge=0, le=2.0, description="preview time of the reference speed (s)"
+    )
     traction_cap: bool = Field(default=True, description="cap throttle by the grip cornering leaves")
     lateral_grip_mps2: float = Field(default=14.2, gt=0, description="lateral acceleration limit at rest")
     lateral_grip_per_v2: float = Field(default=0.0049, ge=0, description="limit growth with downforce, per (m/s)²")

@@ -7,7 +7,8 @@ Steps (the paper's §Pure Pursuit and §Implementation details):
    the car's reference point, ``rear_axle_offset_m`` ahead of it), keep only the part of the curve
    from the car's current position on, pick the sample whose distance is closest to γ·v (clamped);
 4. steering: pure pursuit arc through that point (protocol.pure_pursuit), normalised by full lock;
-5. reference speed: the curve's speed at the lookahead sample; the speed law turns it into pedals;
+5. reference speed: the curve's speed ``speed_preview_s`` after the car's place on it (the paper's:
+   at the lookahead sample, ``speed_reference="lookahead"``); the speed law turns it into pedals;
    throttle and brake are capped by the grip cornering leaves (friction circle: no wheelspin, no lock-up).
 """
 
@@ -29,6 +30,12 @@ DEFAULT_GAMMA_S = 0.6
 # The curve's speed as predicted. 1.2 laps the built-in circuit 12 s faster with no failure, but
 # crashes sooner on circuits the model has not seen (1.3: 1,270 m on Russia, and a crash at home).
 DEFAULT_SPEED_SCALE = 1.0
+# Where the reference speed is read on the curve: "lookahead" is the paper's (the steering lookahead
+# point, γ·v ahead); "preview" is ``speed_preview_s`` after the car's place on the curve. Perfect
+# predictions, bang-bang, one standing lap of the built-in circuit: 67.0 s at the lookahead, 65.1 s with
+# a 0.1 s preview (the expert 63.6 s), no boundary failure either way (docs/controller.md).
+DEFAULT_SPEED_REFERENCE = "preview"
+DEFAULT_SPEED_PREVIEW_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -40,6 +47,8 @@ class PursuitParams:
     max_steer_rad: float = 0.35
     samples: int = 60
     speed_scale: float = DEFAULT_SPEED_SCALE
+    speed_reference: str = DEFAULT_SPEED_REFERENCE  # "lookahead" | "preview"
+    speed_preview_s: float = DEFAULT_SPEED_PREVIEW_S
     rear_axle_offset_m: float = 1.7
     max_reference_speed_mps: float = 120.0
     traction_cap: bool = True
@@ -58,6 +67,8 @@ class PursuitParams:
             max_steer_rad=s.max_steer_rad,
             samples=s.samples,
             speed_scale=s.speed_scale,
+            speed_reference=s.speed_reference,
+            speed_preview_s=s.speed_preview_s,
             rear_axle_offset_m=s.rear_axle_offset_m,
             max_reference_speed_mps=s.max_reference_speed_mps,
             traction_cap=s.traction_cap,
@@ -100,6 +111,17 @@ def sample_prediction(control_points: np.ndarray, horizon_s: float, samples: int
     return pts, speeds
 
 
+def speed_preview_index(start: int, horizon_s: float, p: PursuitParams) -> int:
+    """The sample ``speed_preview_s`` after the car's place on the curve (samples are uniform in time).
+
+    Why not the lookahead point's speed: at γ·v the car asks now for the speed it should have γ s
+    later, so it brakes γ early into every corner and stays that far ahead of the profile down to
+    the apex. A preview of about the pedals' response time keeps the speed where the curve has it.
+    """
+    step = horizon_s / (p.samples - 1)
+    return min(p.samples - 1, start + round(p.speed_preview_s / step))
+
+
 def track(
     control_points: np.ndarray,
     horizon_s: float,
@@ -121,13 +143,14 @@ def track(
     idx = start + pure_pursuit.select_lookahead(ahead, la)
     delta = pure_pursuit.steering_angle(pts[idx], params.wheelbase_m)
     steer = float(np.clip(delta / params.max_steer_rad, -1.0, 1.0))
+    speed_idx = speed_preview_index(start, horizon_s, params) if params.speed_reference == "preview" else idx
     return Tracking(
         steer=steer,
         steering_angle_rad=delta,
         lookahead_m=la,
         lookahead_point=(float(pts[idx, 0]), float(pts[idx, 1])),
         lookahead_index=idx,
-        reference_speed=float(min(speeds[idx] * params.speed_scale, params.max_reference_speed_mps)),
+        reference_speed=float(min(speeds[speed_idx] * params.speed_scale, params.max_reference_speed_mps)),
     )
 
 

@@ -45,6 +45,14 @@ def register(subparsers) -> None:
         "--speed-scale", type=positive_float, default=None,
         help="scale of the predicted curve's speed (default the controller's)",
     )  # fmt: skip
+    p.add_argument(
+        "--speed-reference", choices=["lookahead", "preview"], default=None,
+        help="where the reference speed is read: lookahead (the paper's) or preview (default the controller's)",
+    )  # fmt: skip
+    p.add_argument(
+        "--speed-preview", type=nonneg_float, default=None,
+        help="preview time of the reference speed with --speed-reference preview (s; default the controller's)",
+    )  # fmt: skip
     p.add_argument("--min-lookahead", type=nonneg_float, default=6.0, help="shortest pure-pursuit lookahead (m)")
     p.add_argument(
         "--max-lookahead",
@@ -112,6 +120,8 @@ def _closedloop(args) -> int:
         for k, v in (
             ("gamma_s", args.gamma),
             ("speed_scale", args.speed_scale),
+            ("speed_reference", args.speed_reference),
+            ("speed_preview_s", args.speed_preview),
             ("max_lookahead_m", args.max_lookahead),
         )
         if v is not None

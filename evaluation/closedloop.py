@@ -22,7 +22,13 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE, PursuitParams
+from controller.pure_pursuit_control import (
+    DEFAULT_GAMMA_S,
+    DEFAULT_SPEED_PREVIEW_S,
+    DEFAULT_SPEED_REFERENCE,
+    DEFAULT_SPEED_SCALE,
+    PursuitParams,
+)
 from protocol.errors import UsageError
 
 
@@ -41,6 +47,8 @@ class ClosedLoopConfig(BaseModel):
     max_lookahead_m: float = Field(default=PursuitParams.max_lookahead_m, gt=0)
     speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0)
     speed_law: Literal["bangbang", "pi"] = "bangbang"
+    speed_reference: Literal["lookahead", "preview"] = DEFAULT_SPEED_REFERENCE
+    speed_preview_s: float = Field(default=DEFAULT_SPEED_PREVIEW_S, ge=0, le=2.0)
     crash_m: float = 8.0
     until_failure: bool = Field(default=False, description="end each run at its first boundary failure (longevity)")
     out: Path = Path("runs/eval-closedloop")
@@ -71,6 +79,8 @@ class TrajectoryPilot:
             min_lookahead_m=cfg.min_lookahead_m,
             max_lookahead_m=cfg.max_lookahead_m,
             speed_scale=cfg.speed_scale,
+            speed_reference=cfg.speed_reference,
+            speed_preview_s=cfg.speed_preview_s,
             wheelbase_m=vehicle.wheelbase_m,
             max_steer_rad=vehicle.max_steer_rad,
         )

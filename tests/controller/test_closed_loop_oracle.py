@@ -44,13 +44,18 @@ class Oracle:
 
 
 def drive_one_lap(
-    law, latency_frames: int = 0, compensate: bool = True, max_s: float = 100.0, gamma: float = DEFAULT_GAMMA_S
+    law,
+    latency_frames: int = 0,
+    compensate: bool = True,
+    max_s: float = 100.0,
+    gamma: float = DEFAULT_GAMMA_S,
+    speed_reference: str = "lookahead",
 ) -> dict:
     sim = simulator_world.Simulator(simulator_world.SimConfig(track="builtin"), seed=0)
     st = sim.reset()
     oracle = Oracle(sim)
     metrics = ClosedLoopMetrics(sim.track)
-    params = PursuitParams(gamma=gamma)
+    params = PursuitParams(gamma=gamma, speed_reference=speed_reference)
     queue: list[np.ndarray] = []
     for _ in range(int(max_s * FPS)):
         queue.append(oracle.predict(st))
@@ -77,6 +82,7 @@ def drive_one_lap(
     ids=["gamma0.3", "default"],
 )
 def test_oracle_predictions_drive_a_clean_lap(law, gamma, raceline_m):
+    # the paper's reference speed (at the lookahead point): the controller's math with either law
     res = drive_one_lap(law, gamma=gamma)
     print(
         f"{type(law).__name__} γ {gamma}: {res['lap_times']}, BF {res['boundary_failures']}, "
@@ -85,6 +91,19 @@ def test_oracle_predictions_drive_a_clean_lap(law, gamma, raceline_m):
     assert len(res["lap_times"]) == 1 and res["lap_times"][0] < 75.0  # the expert: ≈ 65 s
     assert res["boundary_failures"] == 0
     assert res["mean_raceline_distance_m"] < raceline_m
+
+
+@pytest.mark.timeout(180)
+def test_default_speed_preview_laps_within_five_percent_of_the_expert_and_stays_inside():
+    # the paper's reference asks now for the speed due γ s later: it brakes γ early into each corner
+    # (67.0 s on this line, measured); the default 0.1 s preview follows the profile: 65.1 s, measured.
+    # The expert's standing lap is 63.6 s; 5 % over it is 66.8 s. (With the PI law the preview is too
+    # short: PI lags the reference, so it overspeeds into the corners: docs/serving.md.)
+    res = drive_one_lap(BangBang(), speed_reference=PursuitParams().speed_reference)
+    assert PursuitParams().speed_reference == "preview"
+    assert len(res["lap_times"]) == 1 and res["lap_times"][0] < 63.6 * 1.05
+    assert res["boundary_failures"] == 0
+    assert res["mean_raceline_distance_m"] < 0.7
 
 
 @pytest.mark.slow

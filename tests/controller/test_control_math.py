@@ -136,17 +136,44 @@ def test_bang_bang_brakes_when_faster_than_reference(length, horizon, speed, mar
     assert (fast.throttle, fast.brake) == (0.0, 0.8)
 
 
-def test_reference_speed_follows_the_curve_derivative_at_the_lookahead():
-    # a braking trajectory: fast at first, slow later; lookahead picks the speed at that point
+def braking_curve(horizon: float) -> np.ndarray:
+    """A straight braking trajectory: v(τ) = 60 − 20 τ / horizon m/s at time τ along it."""
     t = bezier.uniform_t(200)
+    x = 60.0 * horizon * t - 10.0 * horizon * t**2
+    return bezier.fit(np.stack([x, np.zeros_like(x)], -1), 7)
+
+
+def test_reference_speed_follows_the_curve_derivative_at_the_lookahead():
+    # a braking trajectory: fast at first, slow later; the paper's reference is the speed at that point
     horizon = 2.0
-    x = 60.0 * horizon * t - 10.0 * horizon * t**2  # v(t) = 60 - 20 t (per second of the horizon)
-    cp = bezier.fit(np.stack([x, np.zeros_like(x)], -1), 7)
-    tr = track(cp, horizon, 50.0, P)  # lookahead 25 m
+    tr = track(braking_curve(horizon), horizon, 50.0, replace(P, speed_reference="lookahead"))  # lookahead 25 m
     s = np.roots(  # solve x(s) = lookahead x on the known profile
         [-10.0 * horizon, 60.0 * horizon, -tr.lookahead_point[0]]
     ).real.min()
     assert tr.reference_speed == pytest.approx(60.0 - 20.0 * s, rel=1e-3)
+
+
+@settings(deadline=None)
+@given(horizons, st.floats(0.0, 0.5), st.floats(0.0, 0.2), st.floats(0.1, 2.0))
+def test_speed_preview_reads_the_curve_that_long_after_the_car_whatever_the_lookahead(horizon, preview, latency, gamma):
+    p = replace(P, speed_reference="preview", speed_preview_s=preview, gamma=gamma)
+    tr = track(braking_curve(horizon), horizon, 60.0, p, latency_s=latency)
+    step = horizon / (p.samples - 1)  # samples are uniform in time: the index is right to ±1 sample
+    # the car dead-reckons 60·latency m along the curve: x(τ) = 60 τ − 10 τ² / horizon there
+    at = min(horizon, float(np.roots([-10.0 / horizon, 60.0, -60.0 * latency]).real.min()))
+    expected = 60.0 - 20.0 * min(at + preview, horizon) / horizon  # past the curve's end: its last speed
+    assert tr.reference_speed == pytest.approx(expected, abs=20.0 / horizon * 1.5 * step + 1e-3)
+
+
+def test_speed_preview_brakes_later_than_the_lookahead_point_into_a_corner():
+    # the paper's reference (the lookahead point, γ 0.6 s ahead at 50 m/s) asks for the speed the car
+    # should have 0.6 s later, so bang-bang brakes now; a 0.1 s preview still wants 59 m/s: full throttle
+    law = BangBang()
+    at_lookahead = control(braking_curve(2.0), 2.0, 55.0, replace(P, speed_reference="lookahead"), law)
+    preview = control(braking_curve(2.0), 2.0, 55.0, P, law)  # the default: 0.1 s
+    assert at_lookahead.tracking.reference_speed < 55.0 < preview.tracking.reference_speed
+    assert at_lookahead.throttle == 0.0 and at_lookahead.brake > 0.0
+    assert preview.throttle == 1.0 and preview.brake == 0.0
 
 
 @settings(deadline=None)

@@ -1,7 +1,9 @@
-"""`deepracing controller` user mistakes: bad endpoints, a taken listen port, bad numbers → one line, exit 2."""
+"""`deepracing controller` user mistakes (bad endpoints, a taken listen port, bad numbers → one line, exit 2)
+and the speed-reference flags."""
 
 from __future__ import annotations
 
+import json
 import socket
 
 from tests.launcher.cli_helpers import assert_usage_error, run_cli
@@ -28,3 +30,15 @@ def test_bad_numbers():
     assert_usage_error(run_cli("controller", "--samples", "0"), "--samples", "positive integer")
     assert_usage_error(run_cli("controller", "--duration", "-3"), "--duration", "positive number")
     assert_usage_error(run_cli("controller", "--gamma", "-1", "--print-config"), "gamma", "greater than 0")
+    assert_usage_error(
+        run_cli("controller", "--speed-preview", "5", "--print-config"), "speed_preview_s", "less than or equal to 2"
+    )
+
+
+def test_the_speed_reference_flags_reach_the_settings():
+    r = run_cli("controller", "--speed-reference", "lookahead", "--speed-preview", "0.25", "--print-config")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert (s["speed_reference"], s["speed_preview_s"]) == ("lookahead", 0.25)
+    default = json.loads(run_cli("controller", "--print-config").stdout)
+    assert (default["speed_reference"], default["speed_preview_s"]) == ("preview", 0.1)

@@ -38,6 +38,8 @@ def test_a_missing_checkpoint(tmp_path):
         (("--max-seconds", "-1"), ("--max-seconds", "positive number")),
         (("--gamma", "nan"), ("--gamma", "finite")),
         (("--max-lookahead", "0"), ("--max-lookahead", "positive number")),
+        (("--speed-preview", "-0.1"), ("--speed-preview", "not a number ≥ 0")),
+        (("--speed-reference", "apex"), ("--speed-reference", "invalid choice")),
     ],
 )
 def test_bad_numbers_name_the_flag(tmp_path, args, needles):
@@ -59,6 +61,19 @@ def test_the_lookahead_range_reaches_the_controller():
     cfg = ClosedLoopConfig(checkpoint=Path("unused.pt"), min_lookahead_m=8.0, max_lookahead_m=30.0)
     p = TrajectoryPilot(ModelMetadata(architecture="bezier", output="bezier"), VehicleConfig(), cfg).params
     assert (p.min_lookahead_m, p.max_lookahead_m) == (8.0, 30.0)
+
+
+def test_the_speed_reference_reaches_the_controller():
+    from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot
+    from inference_server.models.base import ModelMetadata
+    from simulator.vehicle import VehicleConfig
+
+    md = ModelMetadata(architecture="bezier", output="bezier")
+    default = TrajectoryPilot(md, VehicleConfig(), ClosedLoopConfig(checkpoint=Path("unused.pt"))).params
+    assert (default.speed_reference, default.speed_preview_s) == ("preview", 0.1)
+    cfg = ClosedLoopConfig(checkpoint=Path("unused.pt"), speed_reference="lookahead", speed_preview_s=0.3)
+    p = TrajectoryPilot(md, VehicleConfig(), cfg).params
+    assert (p.speed_reference, p.speed_preview_s) == ("lookahead", 0.3)
 
 
 def test_openloop_random_bytes_checkpoint_against_a_missing_dataset(tmp_path):
