@@ -29,6 +29,7 @@ RUNS=${RUNS:-5}
 # values every report so far used; the shipped defaults may move with tuning of the shipped model)
 GAMMA=${GAMMA:-0.3}
 SPEED_SCALE=${SPEED_SCALE:-1.0}
+SPEED_REFERENCE=${SPEED_REFERENCE:-lookahead}  # the paper's: the curve's speed at the lookahead point
 CONFIGS=${CONFIGS:-"bezier_no3d waypoint_no3d cnn_lstm pilotnet bezier_stream3d bezier waypoint"}
 
 log() { echo "[$(date -u +%H:%M:%S)] $*"; }
@@ -69,7 +70,7 @@ for cfg in $CONFIGS; do
   if [ ! -f "$OUT/cl_$cfg/report.json" ]; then
     log "$cfg: closed loop, $RUNS runs"
     $D evaluate-closedloop "$run/best.pt" --laps 1 --runs "$RUNS" --max-seconds 200 --threads "$THREADS" \
-      --gamma "$GAMMA" --speed-scale "$SPEED_SCALE" --out "$OUT/cl_$cfg" --no-progress > "$OUT/cl_$cfg.log" 2>&1
+      --gamma "$GAMMA" --speed-scale "$SPEED_SCALE" --speed-reference "$SPEED_REFERENCE" --out "$OUT/cl_$cfg" --no-progress > "$OUT/cl_$cfg.log" 2>&1
   fi
   log "$cfg: done"
 done
