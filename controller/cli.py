@@ -11,6 +11,10 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from controller.config import ControllerSettings
 
 
 def register(subparsers) -> None:
@@ -106,6 +110,12 @@ def register(subparsers) -> None:
     p.set_defaults(func=_run)
 
 
+def _speed_reference(settings: ControllerSettings) -> str:
+    if settings.speed_reference == "lookahead":
+        return "at the lookahead point"
+    return f"{settings.speed_preview_s:g} s ahead"
+
+
 _FLAGS = (
     "car",
     "gamma",
@@ -178,7 +188,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         node.start()
         print(
-            f"deepracing controller: car {settings.car}, {settings.speed_law} speed law, gamma {settings.gamma:g} s, "
+            f"deepracing controller: car {settings.car}, {settings.speed_law} speed law on the speed "
+            f"{_speed_reference(settings)}, gamma {settings.gamma:g} s, "
             f"wheelbase {settings.wheelbase_m:g} m, stale after {settings.stale_after_ms:g} ms; Zenoh "
             f"{settings.zenoh.mode} listen={settings.zenoh.listen or '-'} connect={settings.zenoh.connect or '-'}",
             flush=True,
