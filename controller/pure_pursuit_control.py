@@ -15,6 +15,7 @@ Steps (the paper's §Pure Pursuit and §Implementation details):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -34,7 +35,7 @@ DEFAULT_SPEED_SCALE = 1.0
 # point, γ·v ahead); "preview" is ``speed_preview_s`` after the car's place on the curve. Perfect
 # predictions, bang-bang, one standing lap of the built-in circuit: 67.0 s at the lookahead, 65.1 s with
 # a 0.1 s preview (the expert 63.6 s), no boundary failure either way (docs/controller.md).
-DEFAULT_SPEED_REFERENCE = "preview"
+DEFAULT_SPEED_REFERENCE: Literal["lookahead", "preview"] = "preview"
 DEFAULT_SPEED_PREVIEW_S = 0.1
 
 
@@ -47,7 +48,7 @@ class PursuitParams:
     max_steer_rad: float = 0.35
     samples: int = 60
     speed_scale: float = DEFAULT_SPEED_SCALE
-    speed_reference: str = DEFAULT_SPEED_REFERENCE  # "lookahead" | "preview"
+    speed_reference: Literal["lookahead", "preview"] = DEFAULT_SPEED_REFERENCE
     speed_preview_s: float = DEFAULT_SPEED_PREVIEW_S
     rear_axle_offset_m: float = 1.7
     max_reference_speed_mps: float = 120.0
