@@ -154,6 +154,15 @@ def register(subparsers) -> None:
         help="m further inside the limits than the racing line for the expert's line (labels, takeovers; "
         "default 0): room for the model's own path error",
     )
+    p.add_argument(
+        "--start-between",
+        type=nonneg_float,
+        nargs=2,
+        metavar=("FROM_M", "TO_M"),
+        default=None,
+        help="start every session between these distances along the lap, at the expert's speed there "
+        "(default: anywhere, at 40 m/s): more data where the model is weak",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_dagger)
 
@@ -244,7 +253,7 @@ def _dagger(args) -> int:
         seed=args.seed, speed_min=args.speed_min, speed_max=args.speed_max, expert_share=args.expert_share,
         takeover_m=args.takeover, val_sessions=args.val_sessions, colour_jitter=args.colour_jitter,
         looks=args.looks, label_speed=args.label_speed, label_margin_m=args.label_margin,
-        progress=not args.no_progress,
+        start_m=tuple(args.start_between) if args.start_between else None, progress=not args.no_progress,
     )  # fmt: skip
     manifest = dagger(cfg)
     rows = manifest["recording_metadata"]

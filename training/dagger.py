@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
 from protocol.errors import UsageError
@@ -64,7 +64,27 @@ class DaggerConfig(BaseModel):
         description="the expert (labels, takeovers) follows a racing line kept this much further inside the "
         "limits: room for the model's own path error",
     )
+    start_m: tuple[float, float] | None = Field(
+        default=None,
+        description="sessions start between these distances along the lap (m), at the expert's speed there: "
+        "data where the model is weak; default anywhere on the lap, at 40 m/s",
+    )
     progress: bool = True
+
+    @model_validator(mode="after")
+    def _start_range(self) -> DaggerConfig:
+        if self.start_m is not None and not 0 <= self.start_m[0] < self.start_m[1]:
+            raise ValueError(f"start_m: need 0 ≤ from < to, got {self.start_m[0]:g} and {self.start_m[1]:g}")
+        return self
+
+
+def session_start(sim, expert, fraction: float, start_m: tuple[float, float] | None):
+    """The session's first state: anywhere on the lap at 40 m/s, or inside ``start_m`` at the expert's
+    own speed there (a 40 m/s start would reach a fast corner slower than the model ever does)."""
+    if start_m is None:
+        return sim.reset(progress=fraction * sim.track.length, speed=None)
+    at = start_m[0] + fraction * (start_m[1] - start_m[0])
+    return sim.reset(progress=at, speed=expert.target_speed(sim.reset(progress=at)))
 
 
 def session_look(cfg: DaggerConfig, index: int) -> dict:
@@ -143,7 +163,7 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     )  # fmt: skip
     rng = np.random.default_rng([cfg.seed, index, 13])
     k_points = md.num_waypoints
-    st = sim.reset(progress=var["start_fraction"] * track.length, speed=None)
+    st = session_start(sim, driver, var["start_fraction"], cfg.start_m)
     window = FeatureWindow(model, md.context_length)
     out: dict[str, list] = {
         k: [] for k in ("frames", "positions", "velocities", "controls", "speed", "time", "segment")
@@ -242,6 +262,7 @@ def dagger(cfg: DaggerConfig) -> dict:
         "policy": str(cfg.checkpoint),
         "label_speed": cfg.label_speed,
         "label_margin_m": cfg.label_margin_m,
+        "start_m": list(cfg.start_m) if cfg.start_m else None,
         "recordings": names,
         "recording_frames": [len(p["arrays"]["speed"]) for p in per],
         "recording_metadata": [p["summary"] for p in per],

@@ -166,3 +166,31 @@ def test_dagger_cli_writes_expert_paced_labels(tmp_path):
     start = np.linalg.norm(ds.arrays["velocities"][:, 0], axis=1)
     # the session starts at 40 m/s on a piece of the circuit the expert takes faster: the labels start at its pace
     assert np.all(np.abs(start - ds.arrays["speed"]) > 1.0)
+
+
+def test_a_session_starts_inside_its_range_at_the_experts_speed():
+    from training.dagger import session_start
+
+    sim = Simulator(SimConfig(track="builtin"), seed=0)
+    tr = sim.track
+    expert = ExpertDriver(tr, sim.config.vehicle, ExpertConfig())
+    for fraction in (0.0, 0.5, 0.999):
+        st = session_start(sim, expert, fraction, (2500.0, 2950.0))
+        at = float(tr.raceline_progress[int(tr.raceline.project(st.xz[None])[2][0])])
+        assert at == pytest.approx(2500.0 + fraction * 450.0, abs=2.0)
+        # the straight before the 3.1 km corner: the expert is at 265–292 km/h there, not the 40 m/s default
+        assert st.speed == pytest.approx(expert.target_speed(st), rel=0.02) and st.speed > 70.0
+    assert session_start(sim, expert, 0.5, None).speed == pytest.approx(40.0)
+
+
+def test_dagger_cli_start_range(tmp_path):
+    from tests.launcher.cli_helpers import assert_usage_error, run_cli
+
+    out = tmp_path / "focused"
+    args = ("dagger", str(SHIPPED), "--out", str(out), "--sessions", "1", "--val-sessions", "0", "--no-progress")
+    assert_usage_error(run_cli(*args, "--start-between", "2950", "2500"), "start_m", "from < to")
+    assert not out.exists()
+    r = run_cli(*args, "--seconds", "0.5", "--start-between", "2500", "2950")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "manifest.json").read_text())["start_m"] == [2500.0, 2950.0]
+    assert LabelledDataset.open(out).arrays["speed"][0] > 70.0  # started at the expert's pace
