@@ -51,7 +51,11 @@ def register(subparsers) -> None:
     p.add_argument("--max-steer", type=float, dest="max_steer_rad", help="wheel angle (rad) of steer ±1 (0.35)")
     p.add_argument("--samples", type=positive_int, help="uniform samples of the predicted curve (default 60)")
     p.add_argument("--speed-law", choices=["bangbang", "pi"], help="bangbang (the paper's, default) or pi")
-    p.add_argument("--speed-scale", type=float, help="multiplies the curve's reference speed (default 1)")
+    p.add_argument(
+        "--speed-scale",
+        type=float,
+        help="multiplies the curve's reference speed (default 1.06, a calibration of the shipped model)",
+    )
     p.add_argument(
         "--speed-reference",
         choices=["lookahead", "preview"],

@@ -28,9 +28,11 @@ from protocol import bezier, pure_pursuit
 # 80.6 s; 0.6 → none, 79.6 s; 0.7 → none, 78.6 s. On the held-out Russia trackfile γ 0.6 drove
 # 4,789 m before its crash, against 1,276 m with 0.3. docs/models.md ("The controller's lookahead").
 DEFAULT_GAMMA_S = 0.6
-# The curve's speed as predicted. 1.2 laps the built-in circuit 12 s faster with no failure, but
-# crashes sooner on circuits the model has not seen (1.3: 1,270 m on Russia, and a crash at home).
-DEFAULT_SPEED_SCALE = 1.0
+# × the curve's speed: a calibration of the shipped model, whose curves are slower than the expert's
+# (perfect predictions want 1.0). v5 at 1.06 with the 0.1 s preview: 5/5 standing laps, mean 66.3 s, no
+# boundary failure (1.0: 67.4 s); at 1.2 an older model lapped 12 s faster but crashed sooner on circuits
+# it had not seen (1.3: 1,270 m on Russia). docs/models.md, "v5".
+DEFAULT_SPEED_SCALE = 1.06
 # Where the reference speed is read on the curve: "lookahead" is the paper's (the steering lookahead
 # point, γ·v ahead); "preview" is ``speed_preview_s`` after the car's place on the curve. Perfect
 # predictions, bang-bang, one standing lap of the built-in circuit: 67.0 s at the lookahead, 65.1 s with

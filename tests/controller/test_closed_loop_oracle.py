@@ -55,7 +55,8 @@ def drive_one_lap(
     st = sim.reset()
     oracle = Oracle(sim)
     metrics = ClosedLoopMetrics(sim.track)
-    params = PursuitParams(gamma=gamma, speed_reference=speed_reference)
+    # perfect predictions need no speed calibration (the default's is the shipped model's)
+    params = PursuitParams(gamma=gamma, speed_reference=speed_reference, speed_scale=1.0)
     queue: list[np.ndarray] = []
     for _ in range(int(max_s * FPS)):
         queue.append(oracle.predict(st))

@@ -17,8 +17,9 @@ from controller.speed_law import BangBang, PiSpeed
 from protocol import bezier
 from protocol.messages import Telemetry, Vec3
 
-# pure geometry: the arc starts at the curve's origin, and reference speeds are not clamped
-P = PursuitParams(rear_axle_offset_m=0.0, max_reference_speed_mps=1e9)
+# pure geometry: the arc starts at the curve's origin, reference speeds are the curve's (no
+# calibration, no clamp)
+P = PursuitParams(rear_axle_offset_m=0.0, max_reference_speed_mps=1e9, speed_scale=1.0)
 speeds = st.floats(0.0, 90.0)
 horizons = st.floats(0.5, 3.0)
 
