@@ -150,7 +150,8 @@ def test_closedloop_of_a_straight_ahead_driver_matches_its_trace(tmp_path):
     md = default_metadata("bezier_no3d", hidden_size=16, horizon_s=horizon, extra={"output_scale": SCALE})
     ckpt = tmp_path / "straight.pt"
     save_checkpoint(ckpt, constant_model(md, cp))
-    cfg = ClosedLoopConfig(checkpoint=ckpt, max_seconds=8.0, out=tmp_path / "cl", progress=False)
+    # speed scale 1.0: the curve's own speed (the default calibrates the shipped model's slow curves)
+    cfg = ClosedLoopConfig(checkpoint=ckpt, max_seconds=8.0, out=tmp_path / "cl", progress=False, speed_scale=1.0)
     report = evaluate_closedloop(cfg)
     s, run = report["summary"], report["runs"][0]
     trace = np.asarray(run["trace"])  # (time, x, z, speed, steer, throttle, brake) every 6th step
