@@ -54,7 +54,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--speed-scale",
         type=float,
-        help="multiplies the curve's reference speed (default 1.06, a calibration of the shipped model)",
+        help="multiplies the curve's reference speed (default: the checkpoint's calibration, which the "
+        "server sends with each prediction; 1.0 when it sends none)",
     )
     p.add_argument(
         "--speed-reference",
@@ -118,6 +119,10 @@ def _speed_reference(settings: ControllerSettings) -> str:
     if settings.speed_reference == "lookahead":
         return "at the lookahead point"
     return f"{settings.speed_preview_s:g} s ahead"
+
+
+def _speed_scale(settings: ControllerSettings) -> str:
+    return "the model's speed scale" if settings.speed_scale is None else f"{settings.speed_scale:g}"
 
 
 _FLAGS = (
@@ -193,7 +198,7 @@ def _run(args: argparse.Namespace) -> int:
         node.start()
         print(
             f"deepracing controller: car {settings.car}, {settings.speed_law} speed law on the speed "
-            f"{_speed_reference(settings)}, gamma {settings.gamma:g} s, "
+            f"{_speed_reference(settings)} × {_speed_scale(settings)}, gamma {settings.gamma:g} s, "
             f"wheelbase {settings.wheelbase_m:g} m, stale after {settings.stale_after_ms:g} ms; Zenoh "
             f"{settings.zenoh.mode} listen={settings.zenoh.listen or '-'} connect={settings.zenoh.connect or '-'}",
             flush=True,

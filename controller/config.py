@@ -15,7 +15,6 @@ from controller.pure_pursuit_control import (
     DEFAULT_GAMMA_S,
     DEFAULT_SPEED_PREVIEW_S,
     DEFAULT_SPEED_REFERENCE,
-    DEFAULT_SPEED_SCALE,
 )
 from protocol import keys
 from protocol.settings import LayeredSettings
@@ -45,7 +44,12 @@ class ControllerSettings(LayeredSettings):
     speed_law: Literal["bangbang", "pi"] = Field(
         default="bangbang", description="bangbang: the paper's full throttle / full brake; pi: PI + feed-forward"
     )
-    speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0, description="multiplies the curve's reference speed")
+    speed_scale: float | None = Field(
+        default=None,
+        gt=0,
+        description="multiplies the curve's reference speed; default: the checkpoint's calibration, carried "
+        "in each prediction (1.0 when it carries none)",
+    )
     speed_reference: Literal["lookahead", "preview"] = Field(
         default=DEFAULT_SPEED_REFERENCE,
         description="where the reference speed is read: lookahead = at the steering lookahead point (the paper), "

@@ -35,7 +35,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -100,6 +100,7 @@ class ControllerNode:
         self._renewal: SessionRenewal | None = None
         self._generation = 0
         self.params = PursuitParams.from_settings(settings)
+        self._model_params: PursuitParams | None = None  # self.params at the checkpoint's speed scale
         self.rules = FailSafeRules.from_settings(settings)
         self.speed_law = make_speed_law(settings)
         self.yaw = YawRateEstimator()
@@ -375,13 +376,22 @@ class ControllerNode:
             here = self.agent_clock.to_local(pred.msg.capture_time_ns)
         return pred.received_ns if here is None else here
 
+    def _params_for(self, msg: Prediction) -> PursuitParams:
+        """The pursuit parameters with the checkpoint's speed calibration, unless the settings give one."""
+        if self.s.speed_scale is not None or msg.speed_scale in (None, self.params.speed_scale):
+            return self.params
+        if self._model_params is None or self._model_params.speed_scale != msg.speed_scale:
+            self._model_params = replace(self.params, speed_scale=msg.speed_scale)
+        return self._model_params
+
     def _follow(self, pred: _PredictionIn, tel: Telemetry, yaw_rate: float, now: int, dt: float) -> Command:
         msg = pred.msg
         latency_s = 0.0
         if self.s.compensate_latency and not self.s.lockstep:  # a lockstep world did not move meanwhile
             ref = pred.received_ns if self.s.age_reference == "receive" else self._captured_here(pred)
             latency_s = max(0.0, (now - ref) / 1e9)
-        c = control(pred.points, msg.horizon_s, ego_speed(tel), self.params, self.speed_law, yaw_rate, latency_s, dt)
+        params = self._params_for(msg)
+        c = control(pred.points, msg.horizon_s, ego_speed(tel), params, self.speed_law, yaw_rate, latency_s, dt)
         up = msg.timing  # the server's stages travel on; controller_ms and total_ms are stamped at send
         return Command(
             car_id=self.s.car,

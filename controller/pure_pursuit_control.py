@@ -28,11 +28,6 @@ from protocol import bezier, pure_pursuit
 # 80.6 s; 0.6 → none, 79.6 s; 0.7 → none, 78.6 s. On the held-out Russia trackfile γ 0.6 drove
 # 4,789 m before its crash, against 1,276 m with 0.3. docs/models.md ("The controller's lookahead").
 DEFAULT_GAMMA_S = 0.6
-# × the curve's speed: a calibration of the shipped model, whose curves are slower than the expert's
-# (perfect predictions want 1.0). v5 at 1.06 with the 0.1 s preview: 5/5 standing laps, mean 66.3 s, no
-# boundary failure (1.0: 67.4 s); at 1.2 an older model lapped 12 s faster but crashed sooner on circuits
-# it had not seen (1.3: 1,270 m on Russia). docs/models.md, "v5".
-DEFAULT_SPEED_SCALE = 1.06
 # Where the reference speed is read on the curve: "lookahead" is the paper's (the steering lookahead
 # point, γ·v ahead); "preview" is ``speed_preview_s`` after the car's place on the curve. Perfect
 # predictions, bang-bang, one standing lap of the built-in circuit: 67.0 s at the lookahead, 65.1 s with
@@ -49,7 +44,9 @@ class PursuitParams:
     max_lookahead_m: float = 80.0
     max_steer_rad: float = 0.35
     samples: int = 60
-    speed_scale: float = DEFAULT_SPEED_SCALE
+    # × the curve's speed. The node sets it per prediction from the checkpoint's calibration unless
+    # ControllerSettings.speed_scale overrides it; perfect predictions want 1.0
+    speed_scale: float = 1.0
     speed_reference: Literal["lookahead", "preview"] = DEFAULT_SPEED_REFERENCE
     speed_preview_s: float = DEFAULT_SPEED_PREVIEW_S
     rear_axle_offset_m: float = 1.7
@@ -69,7 +66,7 @@ class PursuitParams:
             max_lookahead_m=s.max_lookahead_m,
             max_steer_rad=s.max_steer_rad,
             samples=s.samples,
-            speed_scale=s.speed_scale,
+            speed_scale=1.0 if s.speed_scale is None else s.speed_scale,
             speed_reference=s.speed_reference,
             speed_preview_s=s.speed_preview_s,
             rear_axle_offset_m=s.rear_axle_offset_m,

@@ -43,7 +43,7 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--speed-scale", type=positive_float, default=None,
-        help="scale of the predicted curve's speed (default the controller's)",
+        help="scale of the predicted curve's speed (default the checkpoint's calibration, 1.0 if it has none)",
     )  # fmt: skip
     p.add_argument(
         "--speed-reference", choices=["lookahead", "preview"], default=None,

@@ -26,7 +26,6 @@ from controller.pure_pursuit_control import (
     DEFAULT_GAMMA_S,
     DEFAULT_SPEED_PREVIEW_S,
     DEFAULT_SPEED_REFERENCE,
-    DEFAULT_SPEED_SCALE,
     PursuitParams,
 )
 from protocol.errors import UsageError
@@ -45,7 +44,7 @@ class ClosedLoopConfig(BaseModel):
     gamma_s: float = Field(default=DEFAULT_GAMMA_S, gt=0)
     min_lookahead_m: float = 6.0
     max_lookahead_m: float = Field(default=PursuitParams.max_lookahead_m, gt=0)
-    speed_scale: float = Field(default=DEFAULT_SPEED_SCALE, gt=0)
+    speed_scale: float | None = Field(default=None, gt=0, description="default: the checkpoint's calibration")
     speed_law: Literal["bangbang", "pi"] = "bangbang"
     speed_reference: Literal["lookahead", "preview"] = DEFAULT_SPEED_REFERENCE
     speed_preview_s: float = Field(default=DEFAULT_SPEED_PREVIEW_S, ge=0, le=2.0)
@@ -78,7 +77,7 @@ class TrajectoryPilot:
             gamma=cfg.gamma_s,
             min_lookahead_m=cfg.min_lookahead_m,
             max_lookahead_m=cfg.max_lookahead_m,
-            speed_scale=cfg.speed_scale,
+            speed_scale=metadata.speed_scale if cfg.speed_scale is None else cfg.speed_scale,
             speed_reference=cfg.speed_reference,
             speed_preview_s=cfg.speed_preview_s,
             wheelbase_m=vehicle.wheelbase_m,
@@ -216,6 +215,8 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     model = load_checkpoint(cfg.checkpoint)
+    if cfg.speed_scale is None:  # the checkpoint's calibration, recorded in the report as a number
+        cfg = cfg.model_copy(update={"speed_scale": model.metadata.speed_scale})
     bar = None
     if cfg.progress:
         from tqdm import tqdm

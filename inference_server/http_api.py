@@ -46,6 +46,7 @@ class Controls(BaseModel):
 class PredictResponse(BaseModel):
     model_id: str
     model_version: str
+    speed_scale: float = Field(default=1.0, description="the checkpoint's speed calibration for the controller")
     output: Literal["controls", "waypoints", "bezier"]
     horizon_s: float
     order: int | None = Field(description="Bézier degree; None for an end-to-end (controls) model")
@@ -69,6 +70,7 @@ class ModelInfo(BaseModel):
     image_height: int
     bezier_order: int | None
     horizon_s: float
+    speed_scale: float
     device: str
     accel: str
     checkpoint: str | None
@@ -210,6 +212,7 @@ def build_app(service: Any) -> FastAPI:
                 image_height=m.image_height,
                 bezier_order=service.pipeline.order,
                 horizon_s=m.horizon_s,
+                speed_scale=m.speed_scale,
                 device=str(e.device),
                 accel=e.accel,
                 checkpoint=str(service.checkpoint) if service.checkpoint else None,

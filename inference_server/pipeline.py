@@ -147,6 +147,7 @@ class Pipeline:
                     horizon_s=self.meta.horizon_s,
                     model_id=self.meta.model_id or self.meta.architecture,
                     model_version=self.meta.version,
+                    speed_scale=self.meta.speed_scale,
                     timing=timing,
                 )
                 pred.publish_time_ns = time.monotonic_ns()
@@ -179,6 +180,7 @@ class Pipeline:
         resp: dict = {
             "model_id": self.meta.model_id or self.meta.architecture,
             "model_version": self.meta.version,
+            "speed_scale": self.meta.speed_scale,
             "output": self.meta.output,
             "horizon_s": self.meta.horizon_s,
             "order": self.order,

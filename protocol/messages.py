@@ -112,6 +112,12 @@ class Prediction(_Message):
     horizon_s: float = Field(gt=0)
     model_id: str
     model_version: str = "0"
+    speed_scale: float | None = Field(
+        default=None,
+        gt=0,
+        description="the checkpoint's speed calibration: the controller multiplies the curve's speed by it "
+        "unless it is given a speed scale of its own (absent: 1.0)",
+    )
     publish_time_ns: int = Field(default=0, ge=0, description="server monotonic clock when sent")
     timing: Timing = Field(default_factory=Timing)
 

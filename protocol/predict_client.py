@@ -65,6 +65,7 @@ class PredictionResult:
     trajectory: np.ndarray | None  # (S, 3): t s, x m, y m
     frame_id: int | None = None
     capture_time_ns: int | None = None
+    speed_scale: float = 1.0  # the checkpoint's speed calibration (servers before it sent none: 1.0)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -80,6 +81,7 @@ class PredictionResult:
             trajectory=None if traj is None else np.asarray(traj, dtype=float).reshape(-1, 3),
             frame_id=body.get("frame_id"),
             capture_time_ns=body.get("capture_time_ns"),
+            speed_scale=float(body.get("speed_scale", 1.0)),
             raw=body,
         )
 

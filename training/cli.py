@@ -177,6 +177,11 @@ def register(subparsers) -> None:
         help="what to write (default both)",
     )
     p.add_argument("--half", action="store_true", help="also write a float16-weight checkpoint copy")
+    p.add_argument(
+        "--speed-scale", type=positive_float, default=None, metavar="K",
+        help="set the checkpoint's speed calibration in every file written: the controller multiplies the "
+        "curve's speed by K unless told otherwise (default: keep the checkpoint's, 1.0 if it has none)",
+    )  # fmt: skip
     p.set_defaults(func=_export)
 
 
@@ -270,5 +275,6 @@ def _export(args) -> int:
     from training.export import export
 
     out = args.out or args.checkpoint.parent
-    print(json.dumps(export(args.checkpoint, out, list(args.format), half=args.half), indent=2))
+    result = export(args.checkpoint, out, list(args.format), half=args.half, speed_scale=args.speed_scale)
+    print(json.dumps(result, indent=2))
     return 0

@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_SPEED_SCALE
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S
 from protocol.errors import UsageError
 
 LabelSpeed = Literal["current", "expert"]
@@ -51,7 +51,7 @@ class DaggerConfig(BaseModel):
     val_sessions: int = Field(default=1, ge=0, description="sessions held out for validation")
     gamma_s: float = DEFAULT_GAMMA_S
     min_lookahead_m: float = 6.0
-    speed_scale: float = DEFAULT_SPEED_SCALE
+    speed_scale: float | None = Field(default=None, gt=0, description="the pilot's; default: the checkpoint's")
     label_speed: LabelSpeed = Field(
         default="current",
         description="the labels' pace: current (the expert from the car's own speed) or expert (from the "

@@ -93,15 +93,31 @@ def check_export(model, path: Path, atol: float = 1e-4) -> float:
     return err
 
 
-def export(checkpoint: Path, out_dir: Path, formats: list[str], half: bool = False) -> dict:
+MAX_SPEED_SCALE = 2.0  # ModelMetadata's bound: beyond it a calibration is a typo, not a model trait
+
+
+def export(
+    checkpoint: Path, out_dir: Path, formats: list[str], half: bool = False, speed_scale: float | None = None
+) -> dict:
+    """``speed_scale`` sets the checkpoint's speed calibration (``ModelMetadata.speed_scale``) in every file
+    written, so the controller that follows this model's curves gets it with each prediction."""
     from inference_server.models.registry import load_checkpoint
 
     if not checkpoint.exists():
         raise UsageError(f"checkpoint {checkpoint} does not exist")
+    if speed_scale is not None and not 0 < speed_scale <= MAX_SPEED_SCALE:
+        raise UsageError(f"--speed-scale {speed_scale:g}: need 0 < K ≤ {MAX_SPEED_SCALE:g}")
     model = load_checkpoint(checkpoint)  # CheckpointError (a UsageError) names a foreign file
+    if speed_scale is not None:
+        model.metadata = model.metadata.model_copy(update={"speed_scale": speed_scale})
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = checkpoint.stem
-    result: dict = {"checkpoint": str(checkpoint), "files": {}, "max_abs_error": {}}
+    result: dict = {
+        "checkpoint": str(checkpoint),
+        "speed_scale": model.metadata.speed_scale,
+        "files": {},
+        "max_abs_error": {},
+    }
     for fmt in formats:
         if fmt == "torchscript":
             p = export_torchscript(model, out_dir / f"{stem}.ts")

@@ -300,7 +300,8 @@ def train(cfg: TrainConfig) -> dict:
         if not Path(cfg.init).is_file():
             raise UsageError(f"--init: no checkpoint at {cfg.init}")
         init, metadata = read_checkpoint(cfg.init)
-        metadata = _warm_start_metadata(metadata, cfg.model, cfg.init)
+        # a calibration belongs to the weights it was measured on: a fine-tune starts without one
+        metadata = _warm_start_metadata(metadata, cfg.model, cfg.init).model_copy(update={"speed_scale": 1.0})
         if cfg.model_id:
             metadata = metadata.model_copy(update={"model_id": cfg.model_id})
         state_init = {k: (v.float() if v.is_floating_point() else v) for k, v in init["state_dict"].items()}

@@ -45,6 +45,9 @@ class ModelMetadata(BaseModel):
     mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
     std: tuple[float, float, float] = (0.25, 0.25, 0.25)
     hidden_size: int = 100
+    # × the curve's speed in the controller: this checkpoint's calibration (``deepracing export
+    # --speed-scale``), carried to the controller in every prediction; perfect predictions want 1.0
+    speed_scale: float = Field(default=1.0, gt=0, le=2.0)  # training.export.MAX_SPEED_SCALE
     extra: dict[str, float | int | str | bool] = Field(default_factory=dict)
     training: dict[str, float | int | str] = Field(default_factory=dict, description="recipe and provenance")
 

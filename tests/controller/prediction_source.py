@@ -45,6 +45,7 @@ def main() -> int:
     ap.add_argument("--pipeline-ms", type=float, default=10.0)
     ap.add_argument("--delay", type=float, default=0.0, help="seconds alive before the first prediction")
     ap.add_argument("--max-seconds", type=float, default=120.0)
+    ap.add_argument("--speed-scale", type=float, default=None, help="the checkpoint calibration to send (default none)")
     a = ap.parse_args()
     cfg = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}, "connect": {"endpoints": [a.connect]}}
     session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
@@ -66,6 +67,7 @@ def main() -> int:
             order=a.order,
             horizon_s=a.horizon,
             model_id="fake",
+            speed_scale=a.speed_scale,
             publish_time_ns=now,
             timing=Timing(transport_ms=1.0, model_ms=a.pipeline_ms - 1.0, total_ms=a.pipeline_ms),
         )

@@ -42,8 +42,10 @@ def test_the_speed_reference_flags_reach_the_settings():
     assert (s["speed_reference"], s["speed_preview_s"]) == ("lookahead", 0.25)
     default = json.loads(run_cli("controller", "--print-config").stdout)
     assert (default["speed_reference"], default["speed_preview_s"]) == ("preview", 0.1)
+    assert default["speed_scale"] is None  # the checkpoint's calibration, from each prediction
+    assert json.loads(run_cli("controller", "--speed-scale", "1.1", "--print-config").stdout)["speed_scale"] == 1.1
     # the start line says which speed the law follows (a real controller, one second, no server: safe commands)
-    for flags, words in ((("--speed-preview", "0.2"), "on the speed 0.2 s ahead"),
+    for flags, words in ((("--speed-preview", "0.2"), "on the speed 0.2 s ahead × the model's speed scale"),
                          (("--speed-reference", "lookahead"), "on the speed at the lookahead point")):  # fmt: skip
         r = run_cli("controller", "--duration", "1", *flags)
         assert r.returncode == 0, r.stderr

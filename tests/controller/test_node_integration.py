@@ -453,3 +453,28 @@ def test_lockstep_follows_each_prediction_with_the_telemetry_of_its_frame(loop):
     p.send_signal(signal.SIGTERM)
     out, _ = p.communicate(timeout=10)
     assert "2 waited for their frame's telemetry (1 in vain)" in out.strip().splitlines()[-1]
+
+
+def _pedals_after(loop: Loop, t_ns: int, seconds: float = 1.0) -> list[Command]:
+    assert first_normal(loop, t_ns), "no normal command"
+    time.sleep(seconds)
+    return [c for ts, c in loop.since(t_ns) if not c.safe][-20:]
+
+
+@pytest.mark.timeout(90)
+def test_the_checkpoints_speed_scale_reaches_the_speed_law_unless_the_controller_sets_its_own(loop):
+    # a straight curve at 40 m/s and a car at 42: at the curve's own speed the car brakes; the
+    # checkpoint's calibration 1.2 (sent with each prediction) asks 48 m/s, so it accelerates
+    loop.speed = 42.0
+    loop.start_source("--curve", "straight", "--speed", "40", "--speed-scale", "1.2")
+    follows = loop.start_controller()
+    assert all(c.throttle > 0 and c.brake == 0 for c in _pedals_after(loop, time.monotonic_ns()))
+    follows.send_signal(signal.SIGTERM)
+    out, _ = follows.communicate(timeout=10)
+    assert "× the model's speed scale" in out
+    # --speed-scale on the controller wins over the checkpoint's: at 1.0 the car brakes again
+    own = loop.start_controller("--speed-scale", "1.0")
+    assert all(c.brake > 0 and c.throttle == 0 for c in _pedals_after(loop, time.monotonic_ns()))
+    own.send_signal(signal.SIGTERM)
+    out, _ = own.communicate(timeout=10)
+    assert "× 1, gamma" in out

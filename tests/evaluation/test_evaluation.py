@@ -150,9 +150,10 @@ def test_closedloop_of_a_straight_ahead_driver_matches_its_trace(tmp_path):
     md = default_metadata("bezier_no3d", hidden_size=16, horizon_s=horizon, extra={"output_scale": SCALE})
     ckpt = tmp_path / "straight.pt"
     save_checkpoint(ckpt, constant_model(md, cp))
-    # speed scale 1.0: the curve's own speed (the default calibrates the shipped model's slow curves)
-    cfg = ClosedLoopConfig(checkpoint=ckpt, max_seconds=8.0, out=tmp_path / "cl", progress=False, speed_scale=1.0)
+    # an uncalibrated checkpoint (speed scale 1.0 in its metadata): the curve's own speed
+    cfg = ClosedLoopConfig(checkpoint=ckpt, max_seconds=8.0, out=tmp_path / "cl", progress=False)
     report = evaluate_closedloop(cfg)
+    assert report["config"]["speed_scale"] == 1.0
     s, run = report["summary"], report["runs"][0]
     trace = np.asarray(run["trace"])  # (time, x, z, speed, steer, throttle, brake) every 6th step
     xz, speed = trace[:, 1:3], trace[:, 3]
@@ -185,6 +186,25 @@ def test_closedloop_of_a_straight_ahead_driver_matches_its_trace(tmp_path):
     assert s["mean_raceline_distance_m"] == pytest.approx(rl.mean(), abs=0.05 + 0.05 * rl.mean())
     assert json.loads((tmp_path / "cl" / "report.json").read_text())["summary"] == s
     assert (tmp_path / "cl" / "closedloop.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_closedloop_follows_the_checkpoints_speed_calibration_unless_given_one(tmp_path):
+    v_curve, horizon, n = 16.0, 1.4, 7
+    cp = np.stack([np.arange(n + 1) * v_curve * horizon / n, np.zeros(n + 1)], axis=1)
+    md = default_metadata("bezier_no3d", hidden_size=16, horizon_s=horizon, extra={"output_scale": SCALE})
+    ckpt = tmp_path / "calibrated.pt"
+    save_checkpoint(ckpt, constant_model(md.model_copy(update={"speed_scale": 1.25}), cp))
+
+    def settled(**knobs) -> tuple[float, dict]:
+        cfg = ClosedLoopConfig(checkpoint=ckpt, max_seconds=7.0, out=tmp_path / "cl", progress=False, **knobs)
+        report = evaluate_closedloop(cfg)
+        trace = np.asarray(report["runs"][0]["trace"])
+        return float(trace[trace[:, 0] > 5.0, 3].mean()), report["config"]
+
+    speed, config = settled()
+    assert speed == pytest.approx(1.25 * v_curve, abs=0.5) and config["speed_scale"] == 1.25
+    speed, config = settled(speed_scale=1.0)  # the flag wins over the checkpoint
+    assert speed == pytest.approx(v_curve, abs=0.5) and config["speed_scale"] == 1.0
 
 
 def test_closedloop_drives_in_the_look_it_is_given(tmp_path):

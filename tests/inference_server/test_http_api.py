@@ -20,7 +20,7 @@ from tests.net_helpers import free_port
 def api():
     svc = InferenceService(
         settings(free_port(), http=True, http_port=0, token="s3cret", max_body_bytes=1_000_000),
-        model=small_model("bezier"),
+        model=small_model("bezier", speed_scale=1.1),  # a calibrated checkpoint: the answers carry it
     )
     svc.start()
     client = httpx.Client(
@@ -54,6 +54,7 @@ def test_ops_endpoints_and_openapi(api):
     assert client.get("/readyz").status_code == 200
     models = client.get("/v1/models").json()
     assert models[0]["model_id"] == "bezier" and models[0]["context_length"] == svc.engine.context
+    assert models[0]["speed_scale"] == 1.1
     spec = client.get("/openapi.json").json()
     assert (
         "/v1/predict" in spec["paths"] and MEDIA_TYPE in spec["paths"]["/v1/predict"]["post"]["requestBody"]["content"]
@@ -73,6 +74,7 @@ def test_predict_accepts_pngs_window_and_npy_with_the_same_answer(api):
     assert r1.status_code == 200, r1.text
     body = r1.json()
     np.testing.assert_allclose(np.array(body["control_points"]), expect, rtol=1e-5, atol=1e-6)
+    assert body["speed_scale"] == 1.1
     assert len(body["trajectory"]) == 11 and body["trajectory"][-1][0] == pytest.approx(body["horizon_s"])
     frames = [(FrameMeta(frame_id=10 + i, capture_time_ns=5, width=200, height=66), win[i]) for i in range(c)]
     r2 = client.post("/v1/predict", content=encode_window(frames), headers={"content-type": MEDIA_TYPE})

@@ -25,7 +25,7 @@ from tests.net_helpers import free_port, wait_for
 @pytest.fixture
 def served():
     port = free_port()
-    svc = InferenceService(settings(port), model=small_model("bezier"))
+    svc = InferenceService(settings(port), model=small_model("bezier", speed_scale=1.1))
     svc.start()
     client = client_session(port)
     yield svc, client
@@ -57,6 +57,7 @@ def test_frames_of_two_cars_become_predictions_and_readiness_is_a_token(served):
         p = preds[-1]
         assert p.car_id == car and p.order == 7 and len(p.control_points) == 8
         assert c - 1 <= p.frame_id < sent and p.model_id == "bezier"
+        assert p.speed_scale == 1.1  # the checkpoint's calibration travels with every prediction
         t = p.timing
         assert None not in (t.transport_ms, t.queue_ms, t.preprocess_ms, t.model_ms, t.total_ms)
         assert 0 <= t.transport_ms < t.total_ms < 5000
@@ -89,6 +90,7 @@ def test_queryable_answers_a_window_and_refuses_bad_ones_with_a_reason(served):
     assert len(replies) == 1 and replies[0].ok is not None
     body = json.loads(replies[0].ok.payload.to_bytes())
     assert len(body["control_points"]) == 8 and body["frame_id"] == c - 1 and len(body["trajectory"]) == 30
+    assert body["speed_scale"] == 1.1
     expect = svc.engine.predict_window(np.stack([f[1] for f in frames])[None])[0]
     np.testing.assert_allclose(np.array(body["control_points"]), expect, rtol=1e-5, atol=1e-6)
     for payload, code in (

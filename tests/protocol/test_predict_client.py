@@ -55,6 +55,7 @@ def test_https_answer_equals_the_servers_api_and_the_curve_is_the_bezier_of_its_
         got = client.predict(images, samples=17)
     expect = server_api(srv.url, images, samples=17, ca=pki / "ca.pem")
     assert got.control_points.shape == (info["bezier_order"] + 1, 2)
+    assert got.speed_scale == info["speed_scale"] == expect["speed_scale"]
     np.testing.assert_array_equal(got.control_points, np.array(expect["control_points"]))
     assert got.trajectory.shape == (17, 3)
     np.testing.assert_allclose(got.trajectory[:, 1:], de_casteljau(got.control_points, 17), rtol=0, atol=1e-9)

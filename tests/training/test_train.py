@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -52,6 +53,17 @@ def test_resume_continues(tiny, tmp_path):
     assert [int(r["epoch"]) for r in rows] == [0, 1]
     with pytest.raises(UsageError, match="resume"):
         train(TrainConfig(epochs=1, resume=True, **{**base, "out": tmp_path / "none"}))
+
+
+def test_a_fine_tune_does_not_inherit_the_speed_calibration_of_its_init(tiny, tmp_path):
+    from training.export import export
+
+    base = dict(model="bezier_no3d", data=tiny, batch_size=8, train_limit=8, max_steps=1, progress=False, val_limit=8)
+    first = train(TrainConfig(out=tmp_path / "a", **base))["best"]
+    export(Path(first), tmp_path / "x", [], half=True, speed_scale=1.2)
+    assert load_checkpoint(tmp_path / "x" / "best.half.pt").metadata.speed_scale == 1.2
+    tuned = train(TrainConfig(out=tmp_path / "b", init=tmp_path / "x" / "best.half.pt", **base))["best"]
+    assert load_checkpoint(tuned).metadata.speed_scale == 1.0
 
 
 def test_bad_data_path(tmp_path):

@@ -44,10 +44,14 @@ def test_pipeline_smoke(tmp_path):
     report = json.loads((ev / "report.json").read_text())
     assert report["rows"][0]["model"] == "bezier_no3d" and report["rows"][0]["ade_m"] > 0
     assert (ev / "paths.png").is_file() and (ev / "report.md").is_file()
-    r = run("export", str(tr / "best.pt"), "--out", str(ex), "--format", "onnx", "torchscript", "--half")
+    assert read_metadata(tr / "best.pt").speed_scale == 1.0  # trained: uncalibrated
+    r = run("export", str(tr / "best.pt"), "--out", str(ex), "--format", "onnx", "torchscript", "--half",
+            "--speed-scale", "1.06")  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert (ex / "best.onnx").is_file() and (ex / "best.ts").is_file() and (ex / "best.half.pt").is_file()
-    assert json.loads((ex / "best.onnx.json").read_text())["architecture"] == "bezier"
+    onnx_meta = json.loads((ex / "best.onnx.json").read_text())
+    assert onnx_meta["architecture"] == "bezier" and onnx_meta["speed_scale"] == 1.06
+    assert read_metadata(ex / "best.half.pt").speed_scale == json.loads(r.stdout)["speed_scale"] == 1.06
 
 
 @pytest.mark.parametrize(
@@ -57,6 +61,7 @@ def test_pipeline_smoke(tmp_path):
         (("label", "/nonexistent/x.mcap", "--out", "/tmp/never"), "does not exist"),
         (("evaluate-openloop", "/nonexistent/m.pt", "--data", "/nonexistent"), "does not exist"),
         (("export", "/nonexistent/m.pt"), "does not exist"),
+        (("export", "pyproject.toml", "--speed-scale", "3"), "--speed-scale 3: need 0 < K ≤ 2"),
         (("collect", "--size", "200by66"), "WIDTHxHEIGHT"),
     ],
 )
