@@ -147,7 +147,8 @@ class Pipeline:
                     horizon_s=self.meta.horizon_s,
                     model_id=self.meta.model_id or self.meta.architecture,
                     model_version=self.meta.version,
-                    speed_scale=self.meta.speed_scale,
+                    # an uncalibrated checkpoint sends none: its predictions read as before the field
+                    speed_scale=None if self.meta.speed_scale == 1.0 else self.meta.speed_scale,
                     timing=timing,
                 )
                 pred.publish_time_ns = time.monotonic_ns()

@@ -130,6 +130,11 @@ class Prediction(_Message):
                     raise ValueError("control points must be finite")
         return pts
 
+    def to_bytes(self) -> bytes:
+        """Without ``speed_scale`` when there is none: the bytes an older controller (which forbids unknown
+        fields) still reads, so only a calibrated checkpoint needs a controller that knows the field."""
+        return self.model_dump_json(exclude={"speed_scale"} if self.speed_scale is None else None).encode()
+
     def model_post_init(self, __context: object) -> None:
         if len(self.control_points) != self.order + 1:
             raise ValueError(

@@ -13,7 +13,7 @@ from inference_server.pipeline import Arrival, Pipeline
 from inference_server.sessions import CarSession, SessionTable
 from protocol import bezier
 from protocol.errors import UsageError
-from protocol.messages import FrameMeta
+from protocol.messages import FrameMeta, Prediction
 from tests.inference_server.serving_helpers import frame_bytes, settings, small_model
 
 
@@ -100,6 +100,20 @@ def test_frames_that_arrive_while_a_step_encodes_join_its_head_batch():
     batch = {s.name: s.value for m in metrics.batch.collect() for s in m.samples}
     assert batch["deepracing_server_batch_size_count"] == 1 and batch["deepracing_server_batch_size_sum"] == 4
     assert pipe.step([], lambda *_: None, lambda: []) == 0
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.06])
+def test_predictions_carry_a_calibrated_checkpoints_speed_scale_and_nothing_otherwise(scale):
+    pipe = Pipeline(
+        Engine(small_model("bezier_no3d", speed_scale=scale), "cpu", "eager", 1), settings(), ServerMetrics()
+    )
+    sent: list[bytes] = []
+    for i in range(pipe.engine.context):
+        pipe.step([Arrival("a", frame_bytes("a", i)[0], 0)], lambda car, p: sent.append(p.to_bytes()))
+    assert len(sent) == 1
+    # uncalibrated: the very bytes of a server before the field, which an older controller still reads
+    assert (b"speed_scale" in sent[0]) == (scale != 1.0)
+    assert Prediction.from_bytes(sent[0]).speed_scale == (None if scale == 1.0 else scale)
 
 
 def test_settings_precedence_defaults_file_env_flags(tmp_path, monkeypatch):

@@ -24,8 +24,8 @@ def test_prediction_carries_the_checkpoints_speed_scale_and_older_messages_have_
     base = {"frame_id": 0, "capture_time_ns": 0, "control_points": [(0, 0), (1, 0)], "order": 1, "horizon_s": 1}
     p = Prediction(**base, model_id="m", speed_scale=1.06)
     assert Prediction.from_bytes(p.to_bytes()).speed_scale == 1.06
-    older = Prediction(**base, model_id="m").model_dump_json(exclude={"speed_scale"})  # a server before it
-    assert Prediction.from_bytes(older.encode()).speed_scale is None
+    plain = Prediction(**base, model_id="m").to_bytes()  # no calibration: the bytes of a server before it
+    assert b"speed_scale" not in plain and Prediction.from_bytes(plain).speed_scale is None
     with pytest.raises(ValidationError, match="speed_scale"):
         Prediction(**base, model_id="m", speed_scale=0.0)
 
