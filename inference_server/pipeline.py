@@ -58,6 +58,8 @@ class Pipeline:
         self.sessions = SessionTable(engine.context, settings.idle_timeout_s)
         self.order = outputs.curve_order(self.meta)
         self.publishes_curves = self.order is not None
+        # an uncalibrated checkpoint sends none: its predictions are the bytes of a server before the field
+        self._speed_scale = None if self.meta.speed_scale == 1.0 else self.meta.speed_scale
         self._warn = RateLimitedLog()
         self._max_time_gap_ns = int(settings.max_time_gap_s * 1e9)
 
@@ -147,8 +149,7 @@ class Pipeline:
                     horizon_s=self.meta.horizon_s,
                     model_id=self.meta.model_id or self.meta.architecture,
                     model_version=self.meta.version,
-                    # an uncalibrated checkpoint sends none: its predictions read as before the field
-                    speed_scale=None if self.meta.speed_scale == 1.0 else self.meta.speed_scale,
+                    speed_scale=self._speed_scale,
                     timing=timing,
                 )
                 pred.publish_time_ns = time.monotonic_ns()

@@ -55,6 +55,7 @@ def test_https_answer_equals_the_servers_api_and_the_curve_is_the_bezier_of_its_
         got = client.predict(images, samples=17)
     expect = server_api(srv.url, images, samples=17, ca=pki / "ca.pem")
     assert got.control_points.shape == (info["bezier_order"] + 1, 2)
+    # the shipped checkpoint carries a calibration (1.06), so the client's 1.0 default cannot pass for it
     assert got.speed_scale == info["speed_scale"] == expect["speed_scale"]
     np.testing.assert_array_equal(got.control_points, np.array(expect["control_points"]))
     assert got.trajectory.shape == (17, 3)
