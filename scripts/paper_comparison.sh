@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper's comparison in closed loop: every configuration trained by our pipeline on the same data
-# (16 expert sessions + one DAgger round driven by the shipped model) for the same budget of samples seen,
+# (16 expert sessions + one DAgger round driven by a fixed pilot) for the same budget of samples seen,
 # from scratch, then evaluated open loop on the same validation windows and closed loop over 5 runs of a
 # lap from the same start.
 #
@@ -31,6 +31,10 @@ GAMMA=${GAMMA:-0.3}
 SPEED_SCALE=${SPEED_SCALE:-1.0}
 SPEED_REFERENCE=${SPEED_REFERENCE:-lookahead}  # the paper's: the curve's speed at the lookahead point
 CONFIGS=${CONFIGS:-"bezier_no3d waypoint_no3d cnn_lstm pilotnet bezier_stream3d bezier waypoint"}
+# the DAgger round's pilot, pinned so the data does not change with every model we ship: the checkpoint
+# shipped at this commit (v3, the pilot of the rows already in docs/paper-comparison.md), or PILOT=FILE
+PILOT_COMMIT=${PILOT_COMMIT:-7666f86}
+PILOT=${PILOT:-}
 
 log() { echo "[$(date -u +%H:%M:%S)] $*"; }
 
@@ -44,10 +48,19 @@ if [ ! -f "$DATA/ds/.done" ]; then
   $D label "$DATA/rec" --out "$DATA/ds" --no-progress
   touch "$DATA/ds/.done"
 fi
+mkdir -p "$DATA"
 if [ ! -f "$DATA/dg1/.done" ]; then
-  log "data: one DAgger round driven by the shipped model"
-  $D dagger inference_server/checkpoints/bezier_no3d.pt --out "$DATA/dg1" --sessions 4 --seconds 60 --seed 21 \
-    --val-sessions 1
+  if [ -z "$PILOT" ]; then
+    PILOT="$DATA/pilot_$PILOT_COMMIT.pt"
+    [ -s "$PILOT" ] || git show "$PILOT_COMMIT:inference_server/checkpoints/bezier_no3d.pt" > "$PILOT" || {
+      rm -f "$PILOT"
+      echo "paper_comparison: the pilot is the checkpoint of commit $PILOT_COMMIT, which this checkout's git" \
+        "history lacks (a shallow clone?): fetch the history, or give PILOT=FILE" >&2
+      exit 2
+    }
+  fi
+  log "data: one DAgger round driven by $PILOT"
+  $D dagger "$PILOT" --out "$DATA/dg1" --sessions 4 --seconds 60 --seed 21 --val-sessions 1
   touch "$DATA/dg1/.done"
 fi
 
