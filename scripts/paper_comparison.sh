@@ -60,7 +60,7 @@ if [ ! -f "$DATA/dg1/.done" ]; then
     }
   fi
   log "data: one DAgger round driven by $PILOT"
-  $D dagger "$PILOT" --out "$DATA/dg1" --sessions 4 --seconds 60 --seed 21 --val-sessions 1
+  $D dagger "$PILOT" --out "$DATA/dg1" --sessions 4 --seconds 60 --seed 21 --val-sessions 1 --no-progress
   touch "$DATA/dg1/.done"
 fi
 
