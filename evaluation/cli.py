@@ -1,4 +1,4 @@
-"""``deepracing evaluate-openloop``, ``evaluate-closedloop`` and ``evaluate-compare``."""
+"""``deepracing evaluate-openloop``, ``evaluate-closedloop``, ``evaluate-stretch`` and ``evaluate-compare``."""
 
 from __future__ import annotations
 
@@ -88,6 +88,36 @@ def register(subparsers) -> None:
     p.set_defaults(func=_closedloop)
 
     p = subparsers.add_parser(
+        "evaluate-stretch",
+        help="open loop along the expert's own drive through a stretch of a lap: where a model misreads the view",
+    )
+    p.add_argument("checkpoint", type=Path, help="a trajectory model (Bézier or waypoint)")
+    p.add_argument(
+        "--track", default="builtin", help="built-in name (default builtin), a TUMFTM CSV or a trackfile prefix"
+    )
+    p.add_argument(
+        "--from", dest="from_m", type=nonneg_float, default=0.0, help="lap distance to start at (m; default 0)"
+    )
+    p.add_argument(
+        "--to", dest="to_m", type=positive_float, default=None, help="lap distance to end at (m; default a lap on)"
+    )
+    p.add_argument(
+        "--lead-in",
+        type=nonneg_float,
+        default=200.0,
+        help="the expert drives this far before the stretch (m; default 200)",
+    )
+    p.add_argument("--looks", choices=["plain", "varied"], default="plain", help="the renderer's look (default plain)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the simulated session (default 0)")
+    p.add_argument("--threads", type=nonneg_int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--out", type=Path, default=Path("runs/eval-stretch"), help="report directory (default runs/eval-stretch)"
+    )
+    p.add_argument("--no-plots", action="store_true", help="write the report without the plot")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_stretch)
+
+    p = subparsers.add_parser(
         "evaluate-compare", help="the paper's closed-loop table beside ours, from a comparison run's reports"
     )
     p.add_argument(
@@ -135,6 +165,22 @@ def _closedloop(args) -> int:
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))
+    return 0
+
+
+def _stretch(args) -> int:
+    import json
+
+    from evaluation.stretch import StretchConfig, evaluate_stretch
+
+    cfg = StretchConfig(
+        checkpoint=args.checkpoint, track=args.track, from_m=args.from_m, to_m=args.to_m, lead_in_m=args.lead_in,
+        looks=args.looks, seed=args.seed, threads=args.threads, out=args.out, plots=not args.no_plots,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    report = evaluate_stretch(cfg)
+    print(json.dumps(report["summary"], indent=2))
+    print(f"report: {args.out / 'report.json'}")
     return 0
 
 
