@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -26,7 +27,7 @@ class StretchConfig(BaseModel):
     from_m: float = Field(default=0.0, ge=0, description="lap distance where the stretch starts (m)")
     to_m: float | None = Field(default=None, gt=0, description="where it ends (m; default one lap on)")
     lead_in_m: float = Field(default=200.0, ge=0, description="the expert drives this far before the stretch")
-    looks: str = "plain"
+    looks: Literal["plain", "varied"] = "plain"
     seed: int = 0
     threads: int = Field(default=1, ge=0)
     out: Path = Path("runs/eval-stretch")
