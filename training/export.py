@@ -93,14 +93,12 @@ def check_export(model, path: Path, atol: float = 1e-4) -> float:
     return err
 
 
-MAX_SPEED_SCALE = 2.0  # ModelMetadata's bound: beyond it a calibration is a typo, not a model trait
-
-
 def export(
     checkpoint: Path, out_dir: Path, formats: list[str], half: bool = False, speed_scale: float | None = None
 ) -> dict:
     """``speed_scale`` sets the checkpoint's speed calibration (``ModelMetadata.speed_scale``) in every file
     written, so the controller that follows this model's curves gets it with each prediction."""
+    from inference_server.models.base import MAX_SPEED_SCALE
     from inference_server.models.registry import load_checkpoint
 
     if not checkpoint.exists():

@@ -23,6 +23,7 @@ from torch import nn
 from protocol.errors import UsageError
 
 CHECKPOINT_FORMAT = 1
+MAX_SPEED_SCALE = 2.0  # beyond it a speed calibration is a typo, not a trait of the model
 
 
 class ModelMetadata(BaseModel):
@@ -47,7 +48,7 @@ class ModelMetadata(BaseModel):
     hidden_size: int = 100
     # × the curve's speed in the controller: this checkpoint's calibration (``deepracing export
     # --speed-scale``), carried to the controller in every prediction; perfect predictions want 1.0
-    speed_scale: float = Field(default=1.0, gt=0, le=2.0)  # training.export.MAX_SPEED_SCALE
+    speed_scale: float = Field(default=1.0, gt=0, le=MAX_SPEED_SCALE)
     extra: dict[str, float | int | str | bool] = Field(default_factory=dict)
     training: dict[str, float | int | str] = Field(default_factory=dict, description="recipe and provenance")
 
