@@ -30,7 +30,9 @@ def register(subparsers) -> None:
         help="the model that drives: a trajectory model (pure pursuit follows its curve) or an end-to-end one (its controls apply)",
     )
     p.add_argument(
-        "--track", default="builtin", help="built-in name (default builtin), a TUMFTM CSV or a trackfile prefix"
+        "--track",
+        default="builtin",
+        help="built-in name (default builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix",
     )
     p.add_argument("--laps", type=positive_int, default=1, help="laps per run (default 1)")
     p.add_argument("--max-seconds", type=positive_float, default=240.0, help="simulated time limit per run")
@@ -93,7 +95,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("checkpoint", type=Path, help="a trajectory model (Bézier or waypoint)")
     p.add_argument(
-        "--track", default="builtin", help="built-in name (default builtin), a TUMFTM CSV or a trackfile prefix"
+        "--track",
+        default="builtin",
+        help="built-in name (default builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix",
     )
     p.add_argument(
         "--from", dest="from_m", type=nonneg_float, default=0.0, help="lap distance to start at (m; default 0)"

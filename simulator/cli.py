@@ -16,7 +16,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run the simulator headless. Telemetry in the game's UDP format with --udp, the driver's "
         "view in shared memory with --screen, driven by the expert or by a shared-memory joystick.",
     )
-    p.add_argument("--track", default="builtin", help="built-in name (builtin), a TUMFTM CSV or a trackfile prefix")
+    p.add_argument(
+        "--track",
+        default="builtin",
+        help="built-in name (builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix",
+    )
     p.add_argument(
         "--driver",
         choices=("expert", "joystick"),

@@ -6,6 +6,7 @@ driving direction) with left/right widths per sample, the two limit polylines, a
 
 ``load_track(spec)`` takes:
   * a built-in name (``builtin``, ``default``; see ``BUILTIN_TRACKS``);
+  * ``procedural:SEED``, a generated circuit, a new one for every whole-number seed (``simulator.procedural``);
   * a TUMFTM centre-line CSV ``x_m,y_m,w_tr_right_m,w_tr_left_m`` (``<name>_track.csv``; a
     ``<name>_raceline.csv`` beside it, ``x_m,y_m``, is used as the racing line when present);
     TUMFTM ``(x, y)`` maps to our ``(x, z)`` (both right-handed seen from above);
@@ -712,10 +713,26 @@ def _builtin() -> Track:
     return Track("deepracing-ring", "builtin", centre, w, w.copy(), rl, None, "computed")  # type: ignore[arg-type]
 
 
+def _procedural(seed: int) -> Track:
+    from simulator.procedural import procedural_centre
+
+    centre, w_left, w_right = procedural_centre(seed)
+    rl = min_curvature_line(centre, w_left, w_right, RACELINE_MARGIN)
+    return Track(f"procedural-{seed}", f"procedural:{seed}", centre, w_left, w_right, rl, None, "computed")  # type: ignore[arg-type]
+
+
 @functools.lru_cache(maxsize=8)
 def _load_cached(spec: str) -> Track:
     if spec.lower() in BUILTIN_TRACKS:
         return _builtin()
+    from simulator.procedural import parse_seed
+
+    try:
+        seed = parse_seed(spec)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if seed is not None:
+        return _procedural(seed)
     p = Path(spec)
     if p.suffix.lower() == ".csv":
         return load_tumftm(p)
@@ -726,7 +743,7 @@ def _load_cached(spec: str) -> Track:
             if p.stem.endswith(suffix):
                 return load_trackfiles(str(p.with_name(p.stem.removesuffix(suffix))))
     raise UsageError(
-        f"unknown track {spec!r}: give a built-in name ({', '.join(BUILTIN_TRACKS)}), a TUMFTM CSV "
+        f"unknown track {spec!r}: give a built-in name ({', '.join(BUILTIN_TRACKS)}), procedural:SEED, a TUMFTM CSV "
         f"(x_m,y_m,w_tr_right_m,w_tr_left_m) or a trackfile prefix (PREFIX_innerlimit.track must exist)"
     )
 

@@ -16,7 +16,9 @@ MODELS = ("pilotnet", "cnn_lstm", "waypoint", "waypoint_no3d", "bezier", "bezier
 def _session_arguments(p, sessions: int, speed_min: float) -> None:
     """What `collect` and `dagger` sessions vary alike (training.collect.draw_session_look)."""
     p.add_argument(
-        "--track", default="builtin", help="built-in name (default builtin), a TUMFTM CSV or a trackfile prefix"
+        "--track",
+        default="builtin",
+        help="built-in name (default builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix",
     )
     p.add_argument(
         "--sessions", type=positive_int, default=sessions, help="number of sessions (each a different variation)"
