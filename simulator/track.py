@@ -727,10 +727,7 @@ def _load_cached(spec: str) -> Track:
         return _builtin()
     from simulator.procedural import parse_seed
 
-    try:
-        seed = parse_seed(spec)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    seed = parse_seed(spec)
     if seed is not None:
         return _procedural(seed)
     p = Path(spec)

@@ -80,7 +80,7 @@ def test_load_track_builds_a_racing_line_the_expert_laps_cleanly():
     assert 40.0 < lap.lap_time_s < 90.0
 
 
-@pytest.mark.parametrize("spec", ["procedural:", "procedural:x", "procedural:-3", "procedural:1.5"])
+@pytest.mark.parametrize("spec", ["procedural:", "procedural:x", "procedural:-3", "procedural:1.5", "procedural:²"])
 def test_bad_seeds_are_usage_errors(spec: str):
     with pytest.raises(UsageError, match="procedural:SEED"):
         load_track(spec)
