@@ -7,6 +7,7 @@ from pathlib import Path
 
 def register(subparsers) -> None:
     from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int
+    from simulator.cli import TRACK_HELP
 
     p = subparsers.add_parser(
         "evaluate-openloop", help="open-loop errors of checkpoints on a dataset's validation split"
@@ -32,7 +33,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--track",
         default="builtin",
-        help="built-in name (default builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix",
+        help=TRACK_HELP,
     )
     p.add_argument("--laps", type=positive_int, default=1, help="laps per run (default 1)")
     p.add_argument("--max-seconds", type=positive_float, default=240.0, help="simulated time limit per run")
@@ -97,7 +98,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--track",
         default="builtin",
-        help="built-in name (default builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix",
+        help=TRACK_HELP,
     )
     p.add_argument(
         "--from", dest="from_m", type=nonneg_float, default=0.0, help="lap distance to start at (m; default 0)"

@@ -6,6 +6,11 @@ import argparse
 import json
 import sys
 
+# Every command that takes --track (sim, collect, dagger, evaluate-*) names the same specs (simulator.track.load_track).
+TRACK_HELP = (
+    "built-in name (default builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix"
+)
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from protocol.argtypes import positive_float, positive_int
@@ -19,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--track",
         default="builtin",
-        help="built-in name (builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix",
+        help=TRACK_HELP,
     )
     p.add_argument(
         "--driver",

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int, size_arg, unit_float
 from protocol.errors import UsageError
+from simulator.cli import TRACK_HELP
 
 MODELS = ("pilotnet", "cnn_lstm", "waypoint", "waypoint_no3d", "bezier", "bezier_no3d", "bezier_stream3d")
 
@@ -18,7 +19,7 @@ def _session_arguments(p, sessions: int, speed_min: float) -> None:
     p.add_argument(
         "--track",
         default="builtin",
-        help="built-in name (default builtin), procedural:SEED (a generated circuit), a TUMFTM CSV or a trackfile prefix",
+        help=TRACK_HELP,
     )
     p.add_argument(
         "--sessions", type=positive_int, default=sessions, help="number of sessions (each a different variation)"
