@@ -1,11 +1,13 @@
-"""``deepracing evaluate-openloop``, ``evaluate-closedloop``, ``evaluate-stretch`` and ``evaluate-compare``."""
+"""``deepracing evaluate-openloop``, ``evaluate-closedloop``, ``evaluate-circuits``, ``evaluate-stretch``, ``evaluate-compare``."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 
 def register(subparsers) -> None:
+    from evaluation.circuits import DEFAULT_TRACKS
     from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int
     from simulator.cli import TRACK_HELP
 
@@ -91,6 +93,36 @@ def register(subparsers) -> None:
     p.set_defaults(func=_closedloop)
 
     p = subparsers.add_parser(
+        "evaluate-circuits",
+        help="evaluate-closedloop on several circuits, a row each: which it laps, how far it gets on the others",
+    )
+    p.add_argument("checkpoint", type=Path, help="the model that drives (as for evaluate-closedloop)")
+    p.add_argument(
+        "--tracks", nargs="+", default=list(DEFAULT_TRACKS), metavar="TRACK",
+        help="the circuits, each as for --track of evaluate-closedloop (default: builtin and procedural:2001-2004)",
+    )  # fmt: skip
+    p.add_argument("--laps", type=positive_int, default=1, help="laps per run (default 1)")
+    p.add_argument("--runs", type=positive_int, default=1, help="runs on each circuit (default 1)")
+    p.add_argument(
+        "--max-seconds", type=positive_float, default=200.0, help="simulated time limit per run (default 200)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed of the simulated sessions (default 0)")
+    p.add_argument("--looks", choices=["plain", "varied"], default="plain", help="the renderer's look (default plain)")
+    p.add_argument(
+        "--speed-scale", type=positive_float, default=None,
+        help="scale of the predicted curve's speed (default the checkpoint's calibration)",
+    )  # fmt: skip
+    p.add_argument("--threads", type=nonneg_int, default=1, help="torch threads in each circuit's process (default 1)")
+    p.add_argument("--jobs", type=positive_int, default=1, help="circuits driven side by side (default 1)")
+    p.add_argument(
+        "--out", type=Path, default=Path("runs/eval-circuits"),
+        help="report directory: report.json, report.md, circuits.png, a folder per circuit (default runs/eval-circuits)",
+    )  # fmt: skip
+    p.add_argument("--no-plots", action="store_true", help="write the report without the plot")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_circuits)
+
+    p = subparsers.add_parser(
         "evaluate-stretch",
         help="open loop along the expert's own drive through a stretch of a lap: where a model misreads the view",
     )
@@ -170,6 +202,25 @@ def _closedloop(args) -> int:
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))
+    return 0
+
+
+def _circuits(args) -> int:
+    from evaluation.circuits import CircuitsConfig, evaluate_circuits, markdown_table
+
+    cfg = CircuitsConfig(
+        checkpoint=args.checkpoint, tracks=args.tracks, laps=args.laps, runs=args.runs, max_seconds=args.max_seconds,
+        seed=args.seed, looks=args.looks, speed_scale=args.speed_scale, threads=args.threads, jobs=args.jobs,
+        out=args.out, plots=not args.no_plots, progress=not args.no_progress,
+    )  # fmt: skip
+    report = evaluate_circuits(cfg)
+    print(markdown_table(report["circuits"]))
+    print(f"report: {args.out / 'report.json'}")
+    failed = report["summary"]["failed"]
+    if failed:
+        print(f"deepracing evaluate-circuits: {len(failed)} circuit(s) not evaluated: {', '.join(failed)} "
+              f"(see their log.txt under {args.out})", file=sys.stderr)  # fmt: skip
+        return 1
     return 0
 
 
