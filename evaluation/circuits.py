@@ -24,7 +24,7 @@ from protocol.errors import UsageError
 
 DEFAULT_TRACKS = ("builtin", "procedural:2001", "procedural:2002", "procedural:2003", "procedural:2004")
 # The settings a kept report must match to stand for this run (the rest only change how fast it runs).
-_SAME = ("checkpoint", "track", "laps", "runs", "max_seconds", "seed", "looks")
+_SAME = ("checkpoint", "track", "laps", "runs", "max_seconds", "seed", "looks", "speed_scale")
 
 
 class CircuitsConfig(BaseModel):
@@ -61,30 +61,26 @@ def circuit_dirs(names: list[str]) -> list[str]:
 
 
 def _command(cfg: CircuitsConfig, track: str, out: Path) -> list[str]:
-    cmd = [
+    return [
         sys.executable, "-m", "launcher.main", "evaluate-closedloop", str(cfg.checkpoint), "--track", track,
         "--laps", str(cfg.laps), "--runs", str(cfg.runs), "--max-seconds", repr(cfg.max_seconds),
-        "--seed", str(cfg.seed), "--looks", cfg.looks, "--threads", str(cfg.threads), "--no-progress",
-        "--out", str(out),
+        "--seed", str(cfg.seed), "--looks", cfg.looks, "--speed-scale", repr(cfg.speed_scale),
+        "--threads", str(cfg.threads), "--no-progress", "--out", str(out),
     ]  # fmt: skip
-    if cfg.speed_scale is not None:
-        cmd += ["--speed-scale", repr(cfg.speed_scale)]
-    return cmd
 
 
 def _kept(cfg: CircuitsConfig, track: str, out: Path) -> dict | None:
     """The circuit's existing report when it was made with these settings, else None."""
+    path = out / "report.json"
     try:
-        report = json.loads((out / "report.json").read_text())
+        if path.stat().st_mtime < cfg.checkpoint.stat().st_mtime:  # the checkpoint has changed since
+            return None
+        report = json.loads(path.read_text())
         made = report["config"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
     want = {**cfg.model_dump(mode="json", include=set(_SAME)), "track": track}
-    if any(made.get(k) != v for k, v in want.items()):
-        return None
-    if cfg.speed_scale is not None and made.get("speed_scale") != cfg.speed_scale:
-        return None
-    return report
+    return None if any(made.get(k) != v for k, v in want.items()) else report
 
 
 def circuit_row(track: str, name: str, lap_length_m: float, laps: int, report: dict) -> dict:
@@ -138,7 +134,9 @@ def evaluate_circuits(cfg: CircuitsConfig) -> dict:
 
     if not cfg.checkpoint.is_file():
         raise UsageError(f"checkpoint {cfg.checkpoint} does not exist")
-    load_checkpoint(cfg.checkpoint)  # not a checkpoint: one error now, not one per circuit
+    model = load_checkpoint(cfg.checkpoint)  # not a checkpoint: one error now, not one per circuit
+    if cfg.speed_scale is None:  # the checkpoint's calibration, as evaluate-closedloop takes it
+        cfg = cfg.model_copy(update={"speed_scale": model.metadata.speed_scale})
     if len(set(cfg.tracks)) != len(cfg.tracks):
         raise UsageError(f"--tracks names a circuit twice: {' '.join(cfg.tracks)}")
     tracks = [load_track(t) for t in cfg.tracks]  # every bad name is reported before anything drives

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import time
 from pathlib import Path
 
 from hypothesis import given
@@ -47,7 +50,9 @@ def test_a_crash_row_says_where_and_how_much_of_the_lap():
 
 def test_two_circuits_side_by_side_then_resumed(tmp_path):
     out = tmp_path / "circ"
-    args = ("evaluate-circuits", str(SHIPPED), "--tracks", "builtin", "procedural:3", "--max-seconds", "3")
+    ckpt = tmp_path / "model.pt"
+    shutil.copy(SHIPPED, ckpt)
+    args = ("evaluate-circuits", str(ckpt), "--tracks", "builtin", "procedural:3", "--max-seconds", "3")
     r = run_cli(*args, "--jobs", "2", "--out", str(out), "--no-progress", timeout=240)
     assert r.returncode == 0, r.stderr
     report = json.loads((out / "report.json").read_text())
@@ -75,11 +80,18 @@ def test_two_circuits_side_by_side_then_resumed(tmp_path):
     (row,) = json.loads((out / "report.json").read_text())["circuits"]
     assert not row["kept"], "a report made with other settings must not stand for this run"
 
+    later = time.time() + 5
+    os.utime(ckpt, (later, later))  # a retrained checkpoint at the same path
+    retrained = run_cli(*args, "--tracks", "builtin", "--out", str(out), "--no-progress", timeout=120)
+    assert retrained.returncode == 0, retrained.stderr
+    (row,) = json.loads((out / "report.json").read_text())["circuits"]
+    assert not row["kept"], "a report older than its checkpoint must not stand for it"
+
 
 def test_a_circuit_that_fails_is_a_row_not_the_end(tmp_path):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
-    cfg = CircuitsConfig(checkpoint=junk, tracks=["builtin"], max_seconds=2, out=tmp_path / "o", progress=False)
+    cfg = CircuitsConfig(checkpoint=junk, tracks=["builtin"], max_seconds=2, speed_scale=1.0, out=tmp_path / "o")
     row = _drive(cfg, "builtin", "deepracing-ring", 3926.0)
     assert row["status"] == "failed"
     assert "not a DeepRacing checkpoint" in row["error"]
