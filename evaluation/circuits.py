@@ -24,7 +24,18 @@ from protocol.errors import UsageError
 
 DEFAULT_TRACKS = ("builtin", "procedural:2001", "procedural:2002", "procedural:2003", "procedural:2004")
 # The settings a kept report must match to stand for this run (the rest only change how fast it runs).
-_SAME = ("checkpoint", "track", "laps", "runs", "max_seconds", "seed", "looks", "speed_scale")
+_SAME = (
+    "checkpoint",
+    "track",
+    "laps",
+    "runs",
+    "max_seconds",
+    "seed",
+    "looks",
+    "speed_scale",
+    "pilot",
+    "expert_margin_m",
+)
 
 
 class CircuitsConfig(BaseModel):
@@ -40,6 +51,8 @@ class CircuitsConfig(BaseModel):
     speed_scale: float | None = Field(default=None, gt=0, description="default: the checkpoint's calibration")
     threads: int = Field(default=1, ge=0, description="torch threads in each circuit's process")
     jobs: int = Field(default=1, ge=1, le=64, description="circuits driven side by side")
+    pilot: Literal["model", "expert"] = Field(default="model", description="expert: the controller's ceiling")
+    expert_margin_m: float = Field(default=1.0, ge=0, le=3.0)
     out: Path = Path("runs/eval-circuits")
     plots: bool = True
     progress: bool = True
@@ -65,7 +78,8 @@ def _command(cfg: CircuitsConfig, track: str, out: Path) -> list[str]:
         sys.executable, "-m", "launcher.main", "evaluate-closedloop", str(cfg.checkpoint), "--track", track,
         "--laps", str(cfg.laps), "--runs", str(cfg.runs), "--max-seconds", repr(cfg.max_seconds),
         "--seed", str(cfg.seed), "--looks", cfg.looks, "--speed-scale", repr(cfg.speed_scale),
-        "--threads", str(cfg.threads), "--no-progress", "--out", str(out),
+        "--threads", str(cfg.threads), "--pilot", cfg.pilot, "--expert-margin", repr(cfg.expert_margin_m),
+        "--no-progress", "--out", str(out),
     ]  # fmt: skip
 
 
@@ -135,6 +149,8 @@ def evaluate_circuits(cfg: CircuitsConfig) -> dict:
     if not cfg.checkpoint.is_file():
         raise UsageError(f"checkpoint {cfg.checkpoint} does not exist")
     model = load_checkpoint(cfg.checkpoint)  # not a checkpoint: one error now, not one per circuit
+    if cfg.pilot == "expert" and model.metadata.output == "controls":
+        raise UsageError("--pilot expert feeds the controller trajectories: give a waypoint or Bézier model")
     if cfg.speed_scale is None:  # the checkpoint's calibration, as evaluate-closedloop takes it
         cfg = cfg.model_copy(update={"speed_scale": model.metadata.speed_scale})
     if len(set(cfg.tracks)) != len(cfg.tracks):
@@ -162,6 +178,7 @@ def evaluate_circuits(cfg: CircuitsConfig) -> dict:
     done = [r for r in rows if r["status"] == "done"]
     summary = {
         "checkpoint": str(cfg.checkpoint),
+        "pilot": cfg.pilot,
         "circuits": len(rows),
         "evaluated": len(done),
         "failed": [r["name"] for r in rows if r["status"] != "done"],
@@ -174,7 +191,12 @@ def evaluate_circuits(cfg: CircuitsConfig) -> dict:
     (cfg.out / "report.json").write_text(json.dumps(report, indent=2))
     (cfg.out / "report.md").write_text(markdown_table(rows) + "\n")
     if cfg.plots and done:
-        plot_circuits(done, cfg.out / "circuits.png", f"{cfg.checkpoint.name}: {cfg.laps} lap(s) × {cfg.runs} run(s)")
+        who = (
+            cfg.checkpoint.name
+            if cfg.pilot == "model"
+            else f"the expert's trajectory as {cfg.checkpoint.name}'s output"
+        )
+        plot_circuits(done, cfg.out / "circuits.png", f"{who}: {cfg.laps} lap(s) × {cfg.runs} run(s)")
     return report
 
 

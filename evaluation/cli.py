@@ -89,6 +89,7 @@ def register(subparsers) -> None:
         help="longevity (the paper's test): end each run at its first boundary failure and report the laps before "
         "it; with e.g. --laps 100 --max-seconds 10000",
     )  # fmt: skip
+    _pilot_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_closedloop)
 
@@ -118,6 +119,7 @@ def register(subparsers) -> None:
         "--out", type=Path, default=Path("runs/eval-circuits"),
         help="report directory: report.json, report.md, circuits.png, a folder per circuit (default runs/eval-circuits)",
     )  # fmt: skip
+    _pilot_arguments(p)
     p.add_argument("--no-plots", action="store_true", help="write the report without the plot")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_circuits)
@@ -165,6 +167,21 @@ def register(subparsers) -> None:
     p.set_defaults(func=_compare)
 
 
+def _pilot_arguments(p) -> None:
+    from protocol.argtypes import nonneg_float
+
+    p.add_argument(
+        "--pilot", choices=["model", "expert"], default="model",
+        help="model (default): the checkpoint drives; expert: the expert's own trajectory, shaped as the "
+        "checkpoint's output, goes where its prediction would (a perfect model: the controller's ceiling)",
+    )  # fmt: skip
+    p.add_argument(
+        "--expert-margin", type=nonneg_float, default=1.0,
+        help="with --pilot expert: the expert's racing line kept this far inside the limits (m; default 1.0, "
+        "as the shipped model's DAgger labels)",
+    )  # fmt: skip
+
+
 def _openloop(args) -> int:
     from evaluation.openloop import evaluate_openloop, markdown_table
 
@@ -198,7 +215,7 @@ def _closedloop(args) -> int:
         frame_rate=args.frame_rate, out=args.out, seed=args.seed,
         min_lookahead_m=args.min_lookahead, speed_law=args.speed_law,
         threads=args.threads, looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure,
-        progress=not args.no_progress,
+        pilot=args.pilot, expert_margin_m=args.expert_margin, progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
     print(json.dumps(report["summary"], indent=2))
@@ -211,7 +228,7 @@ def _circuits(args) -> int:
     cfg = CircuitsConfig(
         checkpoint=args.checkpoint, tracks=args.tracks, laps=args.laps, runs=args.runs, max_seconds=args.max_seconds,
         seed=args.seed, looks=args.looks, speed_scale=args.speed_scale, threads=args.threads, jobs=args.jobs,
-        out=args.out, plots=not args.no_plots, progress=not args.no_progress,
+        pilot=args.pilot, expert_margin_m=args.expert_margin, out=args.out, plots=not args.no_plots, progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_circuits(cfg)
     print(markdown_table(report["circuits"]))

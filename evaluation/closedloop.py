@@ -10,6 +10,11 @@ A run ends after ``laps`` laps, ``max_seconds``, or when the car is more than ``
 the track (a crash: the run did not finish). ``until_failure`` is the paper's longevity test: a run
 also ends at its first boundary failure, and ``laps_before_failure`` counts the laps it completed
 before it (give many ``laps`` and a ``max_seconds`` to match).
+
+``pilot="expert"`` puts the expert's own trajectory (the DAgger label: the path the expert drives from
+the car's state, at the expert's pace, fitted as the model's output is) where the model's prediction
+goes. That is a perfect model, so its figures are the controller's ceiling: a circuit it does not lap
+cleanly, no model of this output shape laps through this controller either.
 """
 
 from __future__ import annotations
@@ -55,6 +60,12 @@ class ClosedLoopConfig(BaseModel):
     looks: Literal["plain", "varied"] = Field(default="plain", description="the renderer's look (simulator.looks)")
     look_seed: int | None = Field(default=None, description="seed of a varied look (default: the run's seed)")
     threads: int = Field(default=1, ge=0, description="torch intra-op threads (0 = torch's default)")
+    pilot: Literal["model", "expert"] = Field(
+        default="model", description="expert: the expert's own trajectory in place of the model's (the ceiling)"
+    )
+    expert_margin_m: float = Field(
+        default=1.0, ge=0, le=3.0, description="pilot expert: its racing line kept this far inside the limits"
+    )
     progress: bool = True
 
 
@@ -98,6 +109,26 @@ class TrajectoryPilot:
         except ValueError:  # a curve that does not evaluate: the controller's safe command
             return 0.0, 0.0, 1.0
         return c.steer, c.throttle, c.brake
+
+
+class ExpertPrediction:
+    """What a perfect model would output: the expert's path from the car's state at the expert's pace
+    (``training.dagger.expert_label`` with ``label_speed="expert"``, as the shipped model's DAgger
+    labels are made), shaped as the checkpoint's output (Bézier control points or waypoints)."""
+
+    def __init__(self, metadata, track, vehicle, margin_m: float):
+        from simulator.expert import ExpertConfig, ExpertDriver
+
+        self.md = metadata
+        self.expert = ExpertDriver(track, vehicle, ExpertConfig(line_margin_m=margin_m))
+
+    def predict(self, sim) -> np.ndarray:
+        from protocol import bezier
+        from training.dagger import expert_label
+
+        label = expert_label(sim, self.expert, self.md.horizon_s, self.md.num_waypoints, "expert")
+        pos = label["positions"].astype(np.float64)
+        return bezier.fit(pos, self.md.bezier_order) if self.md.output == "bezier" else pos
 
 
 class FeatureWindow:
@@ -161,6 +192,7 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     # lap still that far short)
     metrics = ClosedLoopMetrics(track, vcfg.length_m, vcfg.width_m, origin_s=0.0)
     window = FeatureWindow(model, md.context_length)
+    oracle = ExpertPrediction(md, track, vcfg, cfg.expert_margin_m) if cfg.pilot == "expert" else None
     cmd = (0.0, 0.0, 0.0)
     steps = round(cfg.max_seconds * cfg.sim_rate)
     crashed = False
@@ -170,11 +202,13 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     trace = []
     for step in range(steps):
         if step % k == 0:
-            img = sim.render(md.image_width, md.image_height)
-            window.add(img)
-            t0 = time.perf_counter()
-            out = window.predict()
-            model_ms.append((time.perf_counter() - t0) * 1e3)
+            if oracle is not None:
+                out = oracle.predict(sim)
+            else:
+                window.add(sim.render(md.image_width, md.image_height))
+                t0 = time.perf_counter()
+                out = window.predict()
+                model_ms.append((time.perf_counter() - t0) * 1e3)
             cmd = pilot.control(out, st.speed, st.yaw_rate, k / cfg.sim_rate)
         st = sim.step(*cmd)
         outside = metrics.update(st.time, st.xz, st.forward[[0, 2]])
@@ -215,6 +249,8 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     model = load_checkpoint(cfg.checkpoint)
+    if cfg.pilot == "expert" and model.metadata.output == "controls":
+        raise UsageError("--pilot expert feeds the controller trajectories: give a waypoint or Bézier model")
     if cfg.speed_scale is None:  # the checkpoint's calibration, recorded in the report as a number
         cfg = cfg.model_copy(update={"speed_scale": model.metadata.speed_scale})
     bar = None
@@ -233,6 +269,7 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
 
     summary = {
         "model": configuration_name(model.metadata),
+        "pilot": cfg.pilot,
         "checkpoint": str(cfg.checkpoint),
         "track": cfg.track,
         "runs": cfg.runs,

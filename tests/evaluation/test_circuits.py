@@ -80,6 +80,15 @@ def test_two_circuits_side_by_side_then_resumed(tmp_path):
     (row,) = json.loads((out / "report.json").read_text())["circuits"]
     assert not row["kept"], "a report made with other settings must not stand for this run"
 
+    expert = ("--pilot", "expert", "--tracks", "procedural:3", "--out", str(out), "--no-progress")
+    ceiling = run_cli(*args[:-1], "4", *expert, timeout=120)
+    assert ceiling.returncode == 0, ceiling.stderr
+    report = json.loads((out / "report.json").read_text())
+    (row,) = report["circuits"]
+    assert not row["kept"], "the model's report must not stand for the expert pilot's"
+    assert report["summary"]["pilot"] == "expert"
+    assert json.loads((out / "procedural-3" / "report.json").read_text())["config"]["pilot"] == "expert"
+
     later = time.time() + 5
     os.utime(ckpt, (later, later))  # a retrained checkpoint at the same path
     retrained = run_cli(*args, "--tracks", "builtin", "--out", str(out), "--no-progress", timeout=120)

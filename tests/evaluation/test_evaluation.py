@@ -276,3 +276,33 @@ def test_feature_window_equals_the_whole_window_forward(name):
             np.testing.assert_allclose(window.predict(), want, rtol=1e-4, atol=1e-4)
             compared += 1
     assert compared == 7
+
+
+def test_the_expert_pilot_drives_where_the_model_would_crash(tmp_path):
+    """A model that only ever says 'straight ahead at 50 m/s' leaves the built-in circuit where its start
+    straight ends; with --pilot expert the same checkpoint's output shape carries the expert's own
+    trajectory instead, and the controller follows it through the corners after, on the racing line."""
+    v_target, horizon, n = 50.0, 1.4, 7
+    cp = np.stack([np.arange(n + 1) * v_target * horizon / n, np.zeros(n + 1)], axis=1)
+    md = default_metadata("bezier_no3d", hidden_size=16, horizon_s=horizon, extra={"output_scale": SCALE})
+    ckpt = tmp_path / "straight.pt"
+    save_checkpoint(ckpt, constant_model(md, cp))
+    base = dict(checkpoint=ckpt, max_seconds=30.0, frame_rate=20.0, progress=False)
+    model = evaluate_closedloop(ClosedLoopConfig(**base, out=tmp_path / "model"))["summary"]
+    expert = evaluate_closedloop(ClosedLoopConfig(**base, pilot="expert", out=tmp_path / "expert"))["summary"]
+    print(f"straight model: {model['distance_m']:.0f} m, crashed {model['crashes']}; expert pilot: "
+          f"{expert['distance_m']:.0f} m, {expert['boundary_failures']} failures, racing line "
+          f"{expert['mean_raceline_distance_m']:.2f} m")  # fmt: skip
+    assert model["pilot"] == "model" and model["boundary_failures"] >= 1
+    assert expert["pilot"] == "expert" and expert["crashes"] == 0 and expert["boundary_failures"] == 0
+    assert expert["distance_m"] > model["distance_m"] + 300 and expert["distance_m"] > 1500
+    assert expert["mean_raceline_distance_m"] < 1.5  # the expert's line, 1 m inside: near the racing line
+    assert expert["model_ms_p50"] is None  # no model ran
+    report = json.loads((tmp_path / "expert" / "report.json").read_text())
+    assert report["config"]["pilot"] == "expert" and report["config"]["expert_margin_m"] == 1.0
+
+
+def test_the_expert_pilot_needs_a_trajectory_model(checkpoints, tmp_path):
+    _, _, paths = checkpoints
+    with pytest.raises(UsageError, match=r"--pilot expert .* waypoint or Bézier"):
+        evaluate_closedloop(ClosedLoopConfig(checkpoint=paths[0], pilot="expert", out=tmp_path / "x", progress=False))

@@ -40,6 +40,8 @@ def test_a_missing_checkpoint(tmp_path):
         (("--max-lookahead", "0"), ("--max-lookahead", "positive number")),
         (("--speed-preview", "-0.1"), ("--speed-preview", "not a number ≥ 0")),
         (("--speed-reference", "apex"), ("--speed-reference", "invalid choice")),
+        (("--pilot", "oracle"), ("--pilot", "invalid choice")),
+        (("--expert-margin", "-1"), ("--expert-margin", "not a number ≥ 0")),
     ],
 )
 def test_bad_numbers_name_the_flag(tmp_path, args, needles):
