@@ -66,6 +66,11 @@ def register(subparsers) -> None:
     p.add_argument(
         "--speed-preview", type=float, dest="speed_preview_s", help="reference speed preview time, s (default 0.1)"
     )
+    p.add_argument(
+        "--pursuit-origin", type=float, dest="pursuit_origin_s",
+        help="start the pursuit arc from the curve's pose this long ahead of the car's place on it, s "
+        "(default 0: from the car, the paper's)",
+    )  # fmt: skip
     p.add_argument("--stale-ms", type=float, dest="stale_after_ms", help="prediction age limit (default 100 ms)")
     p.add_argument("--safe-brake", type=float, help="brake of the safe command (default 0.5)")
     p.add_argument(
@@ -140,6 +145,7 @@ _FLAGS = (
     "speed_scale",
     "speed_reference",
     "speed_preview_s",
+    "pursuit_origin_s",
     "stale_after_ms",
     "safe_brake",
     "age_reference",

@@ -13,6 +13,7 @@ from pydantic_settings import SettingsConfigDict
 
 from controller.pure_pursuit_control import (
     DEFAULT_GAMMA_S,
+    DEFAULT_PURSUIT_ORIGIN_S,
     DEFAULT_SPEED_PREVIEW_S,
     DEFAULT_SPEED_REFERENCE,
 )
@@ -36,6 +37,13 @@ class ControllerSettings(LayeredSettings):
         default=1.7, ge=0, description="rear axle behind the prediction's origin (the car's reference point)"
     )
     max_steer_rad: float = Field(default=0.35, gt=0, description="front-wheel angle that maps to steer ±1")
+    pursuit_origin_s: float = Field(
+        default=DEFAULT_PURSUIT_ORIGIN_S,
+        ge=0,
+        le=0.5,
+        description="the pursuit arc starts from the curve's own pose this long after the car's place on it "
+        "(0 = from the car, the paper's): a path's first tenths are the car's present motion",
+    )
     samples: int = Field(default=60, ge=2, le=2000, description="uniform samples taken from the predicted curve")
     compensate_latency: bool = Field(
         default=True, description="dead-reckon the car's motion from frame capture to now before pursuing"

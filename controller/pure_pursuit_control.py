@@ -6,6 +6,7 @@ Steps (the paper's §Pure Pursuit and §Implementation details):
 3. move the origin back to the rear axle (pure pursuit's arc starts there; predictions are about
    the car's reference point, ``rear_axle_offset_m`` ahead of it), keep only the part of the curve
    from the car's current position on, pick the sample whose distance is closest to γ·v (clamped);
+   with ``pursuit_origin_s`` > 0 the arc starts from the curve's own pose that long ahead instead;
 4. steering: pure pursuit arc through that point (protocol.pure_pursuit), normalised by full lock;
 5. reference speed: the curve's speed ``speed_preview_s`` after the car's place on it (the paper's:
    at the lookahead sample, ``speed_reference="lookahead"``); the speed law turns it into pedals;
@@ -34,6 +35,9 @@ DEFAULT_GAMMA_S = 0.6
 # a 0.1 s preview (the expert 63.6 s), no boundary failure either way (docs/controller.md).
 DEFAULT_SPEED_REFERENCE: Literal["lookahead", "preview"] = "preview"
 DEFAULT_SPEED_PREVIEW_S = 0.1
+# Where the pursuit arc starts: this long after the car's place on the curve, from the curve's own pose
+# there (see pursuit_origin_index). 0 is the paper's pure pursuit from the car.
+DEFAULT_PURSUIT_ORIGIN_S = 0.0
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,7 @@ class PursuitParams:
     speed_reference: Literal["lookahead", "preview"] = DEFAULT_SPEED_REFERENCE
     speed_preview_s: float = DEFAULT_SPEED_PREVIEW_S
     rear_axle_offset_m: float = 1.7
+    pursuit_origin_s: float = DEFAULT_PURSUIT_ORIGIN_S
     max_reference_speed_mps: float = 120.0
     traction_cap: bool = True
     lateral_grip_mps2: float = 14.2
@@ -70,6 +75,7 @@ class PursuitParams:
             speed_reference=s.speed_reference,
             speed_preview_s=s.speed_preview_s,
             rear_axle_offset_m=s.rear_axle_offset_m,
+            pursuit_origin_s=s.pursuit_origin_s,
             max_reference_speed_mps=s.max_reference_speed_mps,
             traction_cap=s.traction_cap,
             lateral_grip_mps2=s.lateral_grip_mps2,
@@ -122,6 +128,31 @@ def speed_preview_index(start: int, horizon_s: float, p: PursuitParams) -> int:
     return min(p.samples - 1, start + round(p.speed_preview_s / step))
 
 
+def pursuit_origin_index(start: int, horizon_s: float, p: PursuitParams) -> int:
+    """The sample ``pursuit_origin_s`` after the car's place on the curve, where the pursuit arc starts.
+
+    Why not at the car: a predicted path is a trajectory, and its first tenths of a second are the
+    car's present motion (steering and yaw take that long to change). From the car, a short
+    lookahead lands on that stretch and asks for the curvature the car already has: off the line in
+    a tightening corner the car never tightens and runs wide (the expert's own paths, fed as perfect
+    predictions, crashed on Britain and Spain that way). Pursuing from the curve's pose a little
+    ahead asks now for the curvature the path reaches once the car can respond.
+    """
+    step = horizon_s / (p.samples - 1)
+    return max(start, min(p.samples - 3, start + round(p.pursuit_origin_s / step)))
+
+
+def pose_frame(pts: np.ndarray, i: int) -> np.ndarray:
+    """The points in the frame of the curve's own pose at sample i (origin there, x along its tangent)."""
+    t = pts[i + 1] - pts[i - 1] if i > 0 else pts[i + 1] - pts[i]
+    n = float(np.hypot(t[0], t[1]))
+    if n < 1e-9:
+        return pts
+    f = t / n
+    left = np.array([-f[1], f[0]])
+    return (pts - pts[i]) @ np.stack([f, left], 1)
+
+
 def track(
     control_points: np.ndarray,
     horizon_s: float,
@@ -136,12 +167,14 @@ def track(
         pts = dead_reckon(pts, speed, yaw_rate, latency_s)
     # the car is somewhere along the curve now: pursue only what lies from there on
     start = int(np.argmin(np.hypot(pts[:, 0], pts[:, 1])))
-    # pure pursuit's arc starts at the rear axle, behind the car's reference point (the label origin)
-    pts = pts + np.array([params.rear_axle_offset_m, 0.0])
-    ahead = pts[start:]
     la = lookahead_distance(speed, params)
-    idx = start + pure_pursuit.select_lookahead(ahead, la)
-    delta = pure_pursuit.steering_angle(pts[idx], params.wheelbase_m)
+    origin = pursuit_origin_index(start, horizon_s, params)
+    frame = pose_frame(pts, origin) if origin > start else pts
+    # pure pursuit's arc starts at the rear axle, behind the car's reference point (the label origin)
+    rear = np.array([params.rear_axle_offset_m, 0.0])
+    frame, pts = frame + rear, pts + rear
+    idx = origin + pure_pursuit.select_lookahead(frame[origin:], la)
+    delta = pure_pursuit.steering_angle(frame[idx], params.wheelbase_m)
     steer = float(np.clip(delta / params.max_steer_rad, -1.0, 1.0))
     speed_idx = speed_preview_index(start, horizon_s, params) if params.speed_reference == "preview" else idx
     return Tracking(

@@ -20,22 +20,15 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from controller.pure_pursuit_control import DEFAULT_PURSUIT_ORIGIN_S
 from protocol.errors import UsageError
 
 DEFAULT_TRACKS = ("builtin", "procedural:2001", "procedural:2002", "procedural:2003", "procedural:2004")
 # The settings a kept report must match to stand for this run (the rest only change how fast it runs).
 _SAME = (
-    "checkpoint",
-    "track",
-    "laps",
-    "runs",
-    "max_seconds",
-    "seed",
-    "looks",
-    "speed_scale",
-    "pilot",
+    "checkpoint", "track", "laps", "runs", "max_seconds", "seed", "looks", "speed_scale", "pursuit_origin_s", "pilot",
     "expert_margin_m",
-)
+)  # fmt: skip
 
 
 class CircuitsConfig(BaseModel):
@@ -49,6 +42,7 @@ class CircuitsConfig(BaseModel):
     seed: int = 0
     looks: Literal["plain", "varied"] = "plain"
     speed_scale: float | None = Field(default=None, gt=0, description="default: the checkpoint's calibration")
+    pursuit_origin_s: float = Field(default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5, description="the controller's")
     threads: int = Field(default=1, ge=0, description="torch threads in each circuit's process")
     jobs: int = Field(default=1, ge=1, le=64, description="circuits driven side by side")
     pilot: Literal["model", "expert"] = Field(default="model", description="expert: the controller's ceiling")
@@ -78,6 +72,7 @@ def _command(cfg: CircuitsConfig, track: str, out: Path) -> list[str]:
         sys.executable, "-m", "launcher.main", "evaluate-closedloop", str(cfg.checkpoint), "--track", track,
         "--laps", str(cfg.laps), "--runs", str(cfg.runs), "--max-seconds", repr(cfg.max_seconds),
         "--seed", str(cfg.seed), "--looks", cfg.looks, "--speed-scale", repr(cfg.speed_scale),
+        "--pursuit-origin", repr(cfg.pursuit_origin_s),
         "--threads", str(cfg.threads), "--pilot", cfg.pilot, "--expert-margin", repr(cfg.expert_margin_m),
         "--no-progress", "--out", str(out),
     ]  # fmt: skip

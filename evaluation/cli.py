@@ -58,6 +58,11 @@ def register(subparsers) -> None:
         "--speed-preview", type=nonneg_float, default=None,
         help="preview time of the reference speed with --speed-reference preview (s; default the controller's)",
     )  # fmt: skip
+    p.add_argument(
+        "--pursuit-origin", type=nonneg_float, default=None,
+        help="start the pursuit arc this long along the curve, from its own pose there (s; 0 = from the car, "
+        "the paper's; default the controller's)",
+    )  # fmt: skip
     p.add_argument("--min-lookahead", type=nonneg_float, default=6.0, help="shortest pure-pursuit lookahead (m)")
     p.add_argument(
         "--max-lookahead",
@@ -112,6 +117,10 @@ def register(subparsers) -> None:
     p.add_argument(
         "--speed-scale", type=positive_float, default=None,
         help="scale of the predicted curve's speed (default the checkpoint's calibration)",
+    )  # fmt: skip
+    p.add_argument(
+        "--pursuit-origin", type=nonneg_float, default=None,
+        help="the controller's pursuit origin (s; as for evaluate-closedloop; default the controller's)",
     )  # fmt: skip
     p.add_argument("--threads", type=nonneg_int, default=1, help="torch threads in each circuit's process (default 1)")
     p.add_argument("--jobs", type=positive_int, default=1, help="circuits driven side by side (default 1)")
@@ -206,6 +215,7 @@ def _closedloop(args) -> int:
             ("speed_scale", args.speed_scale),
             ("speed_reference", args.speed_reference),
             ("speed_preview_s", args.speed_preview),
+            ("pursuit_origin_s", args.pursuit_origin),
             ("max_lookahead_m", args.max_lookahead),
         )
         if v is not None
@@ -228,7 +238,8 @@ def _circuits(args) -> int:
     cfg = CircuitsConfig(
         checkpoint=args.checkpoint, tracks=args.tracks, laps=args.laps, runs=args.runs, max_seconds=args.max_seconds,
         seed=args.seed, looks=args.looks, speed_scale=args.speed_scale, threads=args.threads, jobs=args.jobs,
-        pilot=args.pilot, expert_margin_m=args.expert_margin, out=args.out, plots=not args.no_plots, progress=not args.no_progress,
+        pilot=args.pilot, expert_margin_m=args.expert_margin, out=args.out,
+        **({} if args.pursuit_origin is None else {"pursuit_origin_s": args.pursuit_origin}), plots=not args.no_plots, progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_circuits(cfg)
     print(markdown_table(report["circuits"]))

@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controller.pure_pursuit_control import (
     DEFAULT_GAMMA_S,
+    DEFAULT_PURSUIT_ORIGIN_S,
     DEFAULT_SPEED_PREVIEW_S,
     DEFAULT_SPEED_REFERENCE,
     PursuitParams,
@@ -53,6 +54,7 @@ class ClosedLoopConfig(BaseModel):
     speed_law: Literal["bangbang", "pi"] = "bangbang"
     speed_reference: Literal["lookahead", "preview"] = DEFAULT_SPEED_REFERENCE
     speed_preview_s: float = Field(default=DEFAULT_SPEED_PREVIEW_S, ge=0, le=2.0)
+    pursuit_origin_s: float = Field(default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5)
     crash_m: float = 8.0
     until_failure: bool = Field(default=False, description="end each run at its first boundary failure (longevity)")
     out: Path = Path("runs/eval-closedloop")
@@ -91,6 +93,7 @@ class TrajectoryPilot:
             speed_scale=metadata.speed_scale if cfg.speed_scale is None else cfg.speed_scale,
             speed_reference=cfg.speed_reference,
             speed_preview_s=cfg.speed_preview_s,
+            pursuit_origin_s=cfg.pursuit_origin_s,
             wheelbase_m=vehicle.wheelbase_m,
             max_steer_rad=vehicle.max_steer_rad,
         )

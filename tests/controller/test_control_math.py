@@ -17,9 +17,9 @@ from controller.speed_law import BangBang, PiSpeed
 from protocol import bezier
 from protocol.messages import Telemetry, Vec3
 
-# pure geometry: the arc starts at the curve's origin, reference speeds are the curve's (no
-# calibration, no clamp)
-P = PursuitParams(rear_axle_offset_m=0.0, max_reference_speed_mps=1e9, speed_scale=1.0)
+# pure geometry: the arc starts at the curve's origin (the paper's pursuit from the car), reference
+# speeds are the curve's (no calibration, no clamp)
+P = PursuitParams(rear_axle_offset_m=0.0, max_reference_speed_mps=1e9, speed_scale=1.0, pursuit_origin_s=0.0)
 speeds = st.floats(0.0, 90.0)
 horizons = st.floats(0.5, 3.0)
 
@@ -55,6 +55,43 @@ def test_left_curve_steers_left_right_curve_mirrors(radius, length, speed):
     assert left.steer > 0
     assert right.steer == pytest.approx(-left.steer, abs=1e-12)
     assert left.lookahead_point[1] > 0
+
+
+def tightening(k0: float, k1: float, length: float, n: int = 7) -> np.ndarray:
+    """Bézier of a path whose curvature grows linearly from k0 at the car to k1 at its end (a clothoid):
+    a corner the car, turning at k0 now, has yet to tighten into."""
+    s = np.linspace(0.0, length, 400)
+    heading = k0 * s + (k1 - k0) * s**2 / (2 * length)
+    ds = np.diff(s, prepend=0.0)
+    pts = np.stack([np.cumsum(np.cos(heading) * ds), np.cumsum(np.sin(heading) * ds)], axis=-1)
+    return bezier.fit(pts - pts[0], n)
+
+
+@settings(deadline=None)
+@given(st.floats(40.0, 1000.0), st.floats(5.0, 60.0), st.floats(0.0, 0.5), st.booleans())
+def test_the_pursuit_origin_keeps_a_circle_on_itself(radius, speed, origin, left):
+    """From any pose on a circle, the arc through another of its points is the circle: where the pursuit
+    starts changes nothing on a corner of constant radius."""
+    length = speed * 1.4
+    assume(length < 0.5 * math.pi * radius)
+    cp = arc(radius, length, left=left)
+    there = track(cp, 1.4, speed, replace(P, pursuit_origin_s=origin))
+    assert abs(there.steering_angle_rad) == pytest.approx(math.atan(P.wheelbase_m / radius), rel=1e-2)
+    assert (there.steer > 0) == left
+
+
+def test_the_pursuit_origin_asks_for_the_curvature_the_corner_tightens_to():
+    """Turning at R 70 m now into a corner that tightens to R 40 m within the horizon (an expert's path
+    from outside its line): from the car, a short lookahead asks for about the curvature the car
+    already has; from the curve's pose 0.1-0.3 s ahead it asks for more, and more the further ahead."""
+    speed, horizon = 32.0, 1.4
+    cp = tightening(1 / 70, 1 / 40, speed * horizon)
+    short = replace(P, gamma=0.3)
+    angles = [
+        track(cp, horizon, speed, replace(short, pursuit_origin_s=o)).steering_angle_rad for o in (0, 0.1, 0.2, 0.3)
+    ]
+    assert math.atan(P.wheelbase_m / 70) < angles[0] < angles[1] < angles[2] < angles[3] < math.atan(P.wheelbase_m / 40)
+    assert angles[0] < math.atan(P.wheelbase_m / 60)  # from the car: not much more than its own 1/70
 
 
 def test_pure_pursuit_steering_matches_the_arc_geometry():

@@ -33,6 +33,18 @@ def test_bad_numbers():
     assert_usage_error(
         run_cli("controller", "--speed-preview", "5", "--print-config"), "speed_preview_s", "less than or equal to 2"
     )
+    assert_usage_error(
+        run_cli("controller", "--pursuit-origin", "0.8", "--print-config"),
+        "pursuit_origin_s",
+        "less than or equal to 0.5",
+    )
+
+
+def test_the_pursuit_origin_reaches_the_settings():
+    assert json.loads(run_cli("controller", "--print-config").stdout)["pursuit_origin_s"] == 0.0  # the paper's
+    r = run_cli("controller", "--pursuit-origin", "0.1", "--print-config")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["pursuit_origin_s"] == 0.1
 
 
 def test_the_speed_reference_flags_reach_the_settings():

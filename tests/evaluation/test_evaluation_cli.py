@@ -42,6 +42,7 @@ def test_a_missing_checkpoint(tmp_path):
         (("--speed-reference", "apex"), ("--speed-reference", "invalid choice")),
         (("--pilot", "oracle"), ("--pilot", "invalid choice")),
         (("--expert-margin", "-1"), ("--expert-margin", "not a number ≥ 0")),
+        (("--pursuit-origin", "-0.1"), ("--pursuit-origin", "not a number ≥ 0")),
     ],
 )
 def test_bad_numbers_name_the_flag(tmp_path, args, needles):
@@ -63,6 +64,18 @@ def test_the_lookahead_range_reaches_the_controller():
     cfg = ClosedLoopConfig(checkpoint=Path("unused.pt"), min_lookahead_m=8.0, max_lookahead_m=30.0)
     p = TrajectoryPilot(ModelMetadata(architecture="bezier", output="bezier"), VehicleConfig(), cfg).params
     assert (p.min_lookahead_m, p.max_lookahead_m) == (8.0, 30.0)
+
+
+def test_the_pursuit_origin_reaches_the_controller():
+    from evaluation.closedloop import ClosedLoopConfig, TrajectoryPilot
+    from inference_server.models.base import ModelMetadata
+    from simulator.vehicle import VehicleConfig
+
+    md = ModelMetadata(architecture="bezier", output="bezier")
+    default = TrajectoryPilot(md, VehicleConfig(), ClosedLoopConfig(checkpoint=Path("unused.pt"))).params
+    assert default.pursuit_origin_s == 0.0
+    cfg = ClosedLoopConfig(checkpoint=Path("unused.pt"), pursuit_origin_s=0.1)
+    assert TrajectoryPilot(md, VehicleConfig(), cfg).params.pursuit_origin_s == 0.1
 
 
 def test_the_speed_reference_reaches_the_controller():
