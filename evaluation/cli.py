@@ -58,11 +58,7 @@ def register(subparsers) -> None:
         "--speed-preview", type=nonneg_float, default=None,
         help="preview time of the reference speed with --speed-reference preview (s; default the controller's)",
     )  # fmt: skip
-    p.add_argument(
-        "--pursuit-origin", type=nonneg_float, default=None,
-        help="start the pursuit arc this long along the curve, from its own pose there (s; 0 = from the car, "
-        "the paper's; default the controller's)",
-    )  # fmt: skip
+    _pursuit_origin_argument(p)
     p.add_argument("--min-lookahead", type=nonneg_float, default=6.0, help="shortest pure-pursuit lookahead (m)")
     p.add_argument(
         "--max-lookahead",
@@ -118,10 +114,7 @@ def register(subparsers) -> None:
         "--speed-scale", type=positive_float, default=None,
         help="scale of the predicted curve's speed (default the checkpoint's calibration)",
     )  # fmt: skip
-    p.add_argument(
-        "--pursuit-origin", type=nonneg_float, default=None,
-        help="the controller's pursuit origin (s; as for evaluate-closedloop; default the controller's)",
-    )  # fmt: skip
+    _pursuit_origin_argument(p)
     p.add_argument("--threads", type=nonneg_int, default=1, help="torch threads in each circuit's process (default 1)")
     p.add_argument("--jobs", type=positive_int, default=1, help="circuits driven side by side (default 1)")
     p.add_argument(
@@ -174,6 +167,16 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, help="where comparison.md, comparison.json and plots go")
     p.add_argument("--no-plots", action="store_true", help="write the table without plots")
     p.set_defaults(func=_compare)
+
+
+def _pursuit_origin_argument(p) -> None:
+    from protocol.argtypes import nonneg_float
+
+    p.add_argument(
+        "--pursuit-origin", type=nonneg_float, default=None,
+        help="start the pursuit arc this long along the curve, from its own pose there (s; 0 = from the car, "
+        "the paper's; default the controller's)",
+    )  # fmt: skip
 
 
 def _pilot_arguments(p) -> None:
