@@ -158,6 +158,13 @@ def register(subparsers) -> None:
         "default 0): room for the model's own path error",
     )
     p.add_argument(
+        "--pursuit-origin",
+        type=nonneg_float,
+        default=None,
+        help="the pilot's controller: start the pursuit arc this long along the curve (s; default 0, the paper's "
+        "pursuit from the car; see docs/controller.md)",
+    )
+    p.add_argument(
         "--start-between",
         type=nonneg_float,
         nargs=2,
@@ -261,6 +268,7 @@ def _dagger(args) -> int:
         seed=args.seed, speed_min=args.speed_min, speed_max=args.speed_max, expert_share=args.expert_share,
         takeover_m=args.takeover, val_sessions=args.val_sessions, colour_jitter=args.colour_jitter,
         looks=args.looks, label_speed=args.label_speed, label_margin_m=args.label_margin,
+        **({} if args.pursuit_origin is None else {"pursuit_origin_s": args.pursuit_origin}),
         start_m=tuple(args.start_between) if args.start_between else None, progress=not args.no_progress,
     )  # fmt: skip
     manifest = dagger(cfg)

@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from controller.pure_pursuit_control import DEFAULT_GAMMA_S
+from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_PURSUIT_ORIGIN_S
 from protocol.errors import UsageError
 
 LabelSpeed = Literal["current", "expert"]
@@ -52,6 +52,9 @@ class DaggerConfig(BaseModel):
     gamma_s: float = DEFAULT_GAMMA_S
     min_lookahead_m: float = 6.0
     speed_scale: float | None = Field(default=None, gt=0, description="the pilot's; default: the checkpoint's")
+    pursuit_origin_s: float = Field(
+        default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5, description="the pilot's controller (controller docs, step 3)"
+    )
     label_speed: LabelSpeed = Field(
         default="current",
         description="the labels' pace: current (the expert from the car's own speed) or expert (from the "
@@ -158,7 +161,7 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
         sim.config.vehicle,
         ClosedLoopConfig(
             checkpoint=cfg.checkpoint, gamma_s=cfg.gamma_s, min_lookahead_m=cfg.min_lookahead_m,
-            speed_scale=cfg.speed_scale,
+            speed_scale=cfg.speed_scale, pursuit_origin_s=cfg.pursuit_origin_s,
         ),
     )  # fmt: skip
     rng = np.random.default_rng([cfg.seed, index, 13])
@@ -262,6 +265,7 @@ def dagger(cfg: DaggerConfig) -> dict:
         "policy": str(cfg.checkpoint),
         "label_speed": cfg.label_speed,
         "label_margin_m": cfg.label_margin_m,
+        "pursuit_origin_s": cfg.pursuit_origin_s,
         "start_m": list(cfg.start_m) if cfg.start_m else None,
         "recordings": names,
         "recording_frames": [len(p["arrays"]["speed"]) for p in per],
