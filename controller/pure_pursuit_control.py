@@ -143,8 +143,9 @@ def pursuit_origin_index(start: int, horizon_s: float, p: PursuitParams) -> int:
 
 
 def pose_frame(pts: np.ndarray, i: int) -> np.ndarray:
-    """The points in the frame of the curve's own pose at sample i (origin there, x along its tangent)."""
-    t = pts[i + 1] - pts[i - 1] if i > 0 else pts[i + 1] - pts[i]
+    """The points in the frame of the curve's own pose at sample 0 < i < len - 1 (origin there, x along
+    its tangent)."""
+    t = pts[i + 1] - pts[i - 1]
     n = float(np.hypot(t[0], t[1]))
     if n < 1e-9:
         return pts

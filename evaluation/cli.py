@@ -241,8 +241,9 @@ def _circuits(args) -> int:
     cfg = CircuitsConfig(
         checkpoint=args.checkpoint, tracks=args.tracks, laps=args.laps, runs=args.runs, max_seconds=args.max_seconds,
         seed=args.seed, looks=args.looks, speed_scale=args.speed_scale, threads=args.threads, jobs=args.jobs,
-        pilot=args.pilot, expert_margin_m=args.expert_margin, out=args.out,
-        **({} if args.pursuit_origin is None else {"pursuit_origin_s": args.pursuit_origin}), plots=not args.no_plots, progress=not args.no_progress,
+        pilot=args.pilot, expert_margin_m=args.expert_margin, out=args.out, plots=not args.no_plots,
+        progress=not args.no_progress,
+        **({} if args.pursuit_origin is None else {"pursuit_origin_s": args.pursuit_origin}),
     )  # fmt: skip
     report = evaluate_circuits(cfg)
     print(markdown_table(report["circuits"]))
