@@ -71,6 +71,15 @@ def register(subparsers) -> None:
         help="start the pursuit arc from the curve's pose this long ahead of the car's place on it, s "
         "(default 0: from the car, the paper's)",
     )  # fmt: skip
+    p.add_argument(
+        "--steering", choices=["pursuit", "curvature"],
+        help="pursuit: the arc through the lookahead point (default, the paper's); curvature: steer for the "
+        "curve's own curvature --curvature-preview seconds ahead",
+    )  # fmt: skip
+    p.add_argument(
+        "--curvature-preview", type=float, dest="curvature_preview_s",
+        help="with --steering curvature: where the curvature is read, s after the car's place (default 0.15)",
+    )  # fmt: skip
     p.add_argument("--stale-ms", type=float, dest="stale_after_ms", help="prediction age limit (default 100 ms)")
     p.add_argument("--safe-brake", type=float, help="brake of the safe command (default 0.5)")
     p.add_argument(
@@ -146,6 +155,8 @@ _FLAGS = (
     "speed_reference",
     "speed_preview_s",
     "pursuit_origin_s",
+    "steering",
+    "curvature_preview_s",
     "stale_after_ms",
     "safe_brake",
     "age_reference",

@@ -12,10 +12,13 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from controller.pure_pursuit_control import (
+    DEFAULT_CURVATURE_PREVIEW_S,
     DEFAULT_GAMMA_S,
     DEFAULT_PURSUIT_ORIGIN_S,
     DEFAULT_SPEED_PREVIEW_S,
     DEFAULT_SPEED_REFERENCE,
+    DEFAULT_STEERING,
+    Steering,
 )
 from protocol import keys
 from protocol.settings import LayeredSettings
@@ -43,6 +46,18 @@ class ControllerSettings(LayeredSettings):
         le=0.5,
         description="the pursuit arc starts from the curve's own pose this long after the car's place on it "
         "(0 = from the car, the paper's): a path's first tenths are the car's present motion",
+    )
+    steering: Steering = Field(
+        default=DEFAULT_STEERING,
+        description="pursuit: the arc through the lookahead point (the paper's); curvature: the wheel angle of "
+        "the curve's own curvature curvature_preview_s ahead (tracks tightening corners)",
+    )
+    curvature_preview_s: float = Field(
+        default=DEFAULT_CURVATURE_PREVIEW_S,
+        ge=0,
+        le=1.0,
+        description="with steering=curvature: where on the curve its curvature is read, s after the car's place "
+        "(about the steering actuator's response time)",
     )
     samples: int = Field(default=60, ge=2, le=2000, description="uniform samples taken from the predicted curve")
     compensate_latency: bool = Field(

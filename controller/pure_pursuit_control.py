@@ -8,6 +8,8 @@ Steps (the paper's §Pure Pursuit and §Implementation details):
    from the car's current position on, pick the sample whose distance is closest to γ·v (clamped);
    with ``pursuit_origin_s`` > 0 the arc starts from the curve's own pose that long ahead instead;
 4. steering: pure pursuit arc through that point (protocol.pure_pursuit), normalised by full lock;
+   with ``steering="curvature"`` the angle that drives the curve's own curvature ``curvature_preview_s``
+   after the car's place on it instead (the lookahead point still sets a "lookahead" speed reference);
 5. reference speed: the curve's speed ``speed_preview_s`` after the car's place on it (the paper's:
    at the lookahead sample, ``speed_reference="lookahead"``); the speed law turns it into pedals;
    throttle and brake are capped by the grip cornering leaves (friction circle: no wheelspin, no lock-up).
@@ -38,6 +40,13 @@ DEFAULT_SPEED_PREVIEW_S = 0.1
 # Where the pursuit arc starts: this long after the car's place on the curve, from the curve's own pose
 # there (see pursuit_origin_index). 0 is the paper's pure pursuit from the car.
 DEFAULT_PURSUIT_ORIGIN_S = 0.0
+# How the wheel angle is chosen: "pursuit" is the paper's arc through the lookahead point; "curvature"
+# steers for the curve's own curvature a little ahead (see curvature_steering_angle). Perfect
+# predictions, one flying lap of each real trackfile: pursuit from the car leaves the track 7-8 times
+# (Australia, Russia) or crashes (Spain, Britain); curvature at 0.15 s never leaves it (docs/controller.md).
+Steering = Literal["pursuit", "curvature"]
+DEFAULT_STEERING: Steering = "pursuit"
+DEFAULT_CURVATURE_PREVIEW_S = 0.15
 
 
 @dataclass(frozen=True)
@@ -55,6 +64,8 @@ class PursuitParams:
     speed_preview_s: float = DEFAULT_SPEED_PREVIEW_S
     rear_axle_offset_m: float = 1.7
     pursuit_origin_s: float = DEFAULT_PURSUIT_ORIGIN_S
+    steering: Steering = DEFAULT_STEERING
+    curvature_preview_s: float = DEFAULT_CURVATURE_PREVIEW_S
     max_reference_speed_mps: float = 120.0
     traction_cap: bool = True
     lateral_grip_mps2: float = 14.2
@@ -76,6 +87,8 @@ class PursuitParams:
             speed_preview_s=s.speed_preview_s,
             rear_axle_offset_m=s.rear_axle_offset_m,
             pursuit_origin_s=s.pursuit_origin_s,
+            steering=s.steering,
+            curvature_preview_s=s.curvature_preview_s,
             max_reference_speed_mps=s.max_reference_speed_mps,
             traction_cap=s.traction_cap,
             lateral_grip_mps2=s.lateral_grip_mps2,
@@ -142,6 +155,30 @@ def pursuit_origin_index(start: int, horizon_s: float, p: PursuitParams) -> int:
     return max(start, min(p.samples - 3, start + round(p.pursuit_origin_s / step)))
 
 
+def curve_curvature(control_points: np.ndarray, t: float) -> float:
+    """Signed curvature (1/m, + = turning left) of the Bézier curve at parameter ``t``."""
+    P = np.asarray(control_points, dtype=np.float64)
+    d1 = bezier.derivative(P, np.array([t]), 1)[0]
+    d2 = bezier.derivative(P, np.array([t]), 2)[0]
+    n = float(np.hypot(d1[0], d1[1]))
+    if n < 1e-6:  # a curve standing still has no heading to turn
+        return 0.0
+    return float(d1[0] * d2[1] - d1[1] * d2[0]) / n**3
+
+
+def curvature_steering_angle(control_points: np.ndarray, start: int, horizon_s: float, p: PursuitParams) -> float:
+    """The wheel angle whose arc has the curve's curvature ``curvature_preview_s`` after the car's place
+    on it (sample ``start``): δ = atan(L·κ).
+
+    Why not pure pursuit: a predicted path is the trajectory of a car that is already steering; its
+    curvature at time t is what its wheel angle at t produced. The steering actuator needs about
+    0.15–0.2 s to move (rate-limited), so asking now for the curvature the path has that much later
+    tracks it where an arc to a point 0.6 s ahead averages over the corner's tightening and runs wide.
+    """
+    t = min(1.0, start / (p.samples - 1) + p.curvature_preview_s / horizon_s)
+    return float(np.arctan(p.wheelbase_m * curve_curvature(control_points, t)))
+
+
 def pose_frame(pts: np.ndarray, i: int) -> np.ndarray:
     """The points in the frame of the curve's own pose at sample 0 < i < len - 1 (origin there, x along
     its tangent)."""
@@ -175,7 +212,10 @@ def track(
     rear = np.array([params.rear_axle_offset_m, 0.0])
     frame, pts = frame + rear, pts + rear
     idx = origin + pure_pursuit.select_lookahead(frame[origin:], la)
-    delta = pure_pursuit.steering_angle(frame[idx], params.wheelbase_m)
+    if params.steering == "curvature":
+        delta = curvature_steering_angle(control_points, start, horizon_s, params)
+    else:
+        delta = pure_pursuit.steering_angle(frame[idx], params.wheelbase_m)
     steer = float(np.clip(delta / params.max_steer_rad, -1.0, 1.0))
     speed_idx = speed_preview_index(start, horizon_s, params) if params.speed_reference == "preview" else idx
     return Tracking(

@@ -20,14 +20,19 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.pure_pursuit_control import DEFAULT_PURSUIT_ORIGIN_S
+from controller.pure_pursuit_control import (
+    DEFAULT_CURVATURE_PREVIEW_S,
+    DEFAULT_PURSUIT_ORIGIN_S,
+    DEFAULT_STEERING,
+    Steering,
+)
 from protocol.errors import UsageError
 
 DEFAULT_TRACKS = ("builtin", "procedural:2001", "procedural:2002", "procedural:2003", "procedural:2004")
 # The settings a kept report must match to stand for this run (the rest only change how fast it runs).
 _SAME = (
     "checkpoint", "track", "laps", "runs", "max_seconds", "seed", "looks", "speed_scale", "pursuit_origin_s", "pilot",
-    "expert_margin_m",
+    "expert_margin_m", "steering", "curvature_preview_s",
 )  # fmt: skip
 
 
@@ -43,6 +48,10 @@ class CircuitsConfig(BaseModel):
     looks: Literal["plain", "varied"] = "plain"
     speed_scale: float | None = Field(default=None, gt=0, description="default: the checkpoint's calibration")
     pursuit_origin_s: float = Field(default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5, description="the controller's")
+    steering: Steering = Field(default=DEFAULT_STEERING, description="the controller's")
+    curvature_preview_s: float = Field(
+        default=DEFAULT_CURVATURE_PREVIEW_S, ge=0, le=1.0, description="the controller's"
+    )
     threads: int = Field(default=1, ge=0, description="torch threads in each circuit's process")
     jobs: int = Field(default=1, ge=1, le=64, description="circuits driven side by side")
     pilot: Literal["model", "expert"] = Field(default="model", description="expert: the controller's ceiling")
@@ -72,7 +81,8 @@ def _command(cfg: CircuitsConfig, track: str, out: Path) -> list[str]:
         sys.executable, "-m", "launcher.main", "evaluate-closedloop", str(cfg.checkpoint), "--track", track,
         "--laps", str(cfg.laps), "--runs", str(cfg.runs), "--max-seconds", repr(cfg.max_seconds),
         "--seed", str(cfg.seed), "--looks", cfg.looks, "--speed-scale", repr(cfg.speed_scale),
-        "--pursuit-origin", repr(cfg.pursuit_origin_s),
+        "--pursuit-origin", repr(cfg.pursuit_origin_s), "--steering", cfg.steering,
+        "--curvature-preview", repr(cfg.curvature_preview_s),
         "--threads", str(cfg.threads), "--pilot", cfg.pilot, "--expert-margin", repr(cfg.expert_margin_m),
         "--no-progress", "--out", str(out),
     ]  # fmt: skip

@@ -58,7 +58,7 @@ def register(subparsers) -> None:
         "--speed-preview", type=nonneg_float, default=None,
         help="preview time of the reference speed with --speed-reference preview (s; default the controller's)",
     )  # fmt: skip
-    _pursuit_origin_argument(p)
+    add_controller_arguments(p)
     p.add_argument("--min-lookahead", type=nonneg_float, default=6.0, help="shortest pure-pursuit lookahead (m)")
     p.add_argument(
         "--max-lookahead",
@@ -114,7 +114,7 @@ def register(subparsers) -> None:
         "--speed-scale", type=positive_float, default=None,
         help="scale of the predicted curve's speed (default the checkpoint's calibration)",
     )  # fmt: skip
-    _pursuit_origin_argument(p)
+    add_controller_arguments(p)
     p.add_argument("--threads", type=nonneg_int, default=1, help="torch threads in each circuit's process (default 1)")
     p.add_argument("--jobs", type=positive_int, default=1, help="circuits driven side by side (default 1)")
     p.add_argument(
@@ -169,7 +169,8 @@ def register(subparsers) -> None:
     p.set_defaults(func=_compare)
 
 
-def _pursuit_origin_argument(p) -> None:
+def add_controller_arguments(p) -> None:
+    """The steering flags every command that drives through the controller takes (default: the controller's)."""
     from protocol.argtypes import nonneg_float
 
     p.add_argument(
@@ -177,6 +178,25 @@ def _pursuit_origin_argument(p) -> None:
         help="start the pursuit arc this long along the curve, from its own pose there (s; 0 = from the car, "
         "the paper's; default the controller's)",
     )  # fmt: skip
+    p.add_argument(
+        "--steering", choices=["pursuit", "curvature"], default=None,
+        help="pursuit: the arc through the lookahead point (the paper's, default); curvature: steer for the "
+        "curve's own curvature --curvature-preview seconds ahead (docs/controller.md)",
+    )  # fmt: skip
+    p.add_argument(
+        "--curvature-preview", type=nonneg_float, default=None,
+        help="with --steering curvature: where the curvature is read, s after the car's place (default 0.15)",
+    )  # fmt: skip
+
+
+def controller_knobs(args) -> dict:
+    """The steering flags that were given, as ClosedLoopConfig / CircuitsConfig / DaggerConfig fields."""
+    given = (
+        ("pursuit_origin_s", args.pursuit_origin),
+        ("steering", args.steering),
+        ("curvature_preview_s", args.curvature_preview),
+    )
+    return {k: v for k, v in given if v is not None}
 
 
 def _pilot_arguments(p) -> None:
@@ -218,13 +238,12 @@ def _closedloop(args) -> int:
             ("speed_scale", args.speed_scale),
             ("speed_reference", args.speed_reference),
             ("speed_preview_s", args.speed_preview),
-            ("pursuit_origin_s", args.pursuit_origin),
             ("max_lookahead_m", args.max_lookahead),
         )
         if v is not None
     }
     cfg = ClosedLoopConfig(
-        **knobs, checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
+        **knobs, **controller_knobs(args), checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, out=args.out, seed=args.seed,
         min_lookahead_m=args.min_lookahead, speed_law=args.speed_law,
         threads=args.threads, looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure,
@@ -243,7 +262,7 @@ def _circuits(args) -> int:
         seed=args.seed, looks=args.looks, speed_scale=args.speed_scale, threads=args.threads, jobs=args.jobs,
         pilot=args.pilot, expert_margin_m=args.expert_margin, out=args.out, plots=not args.no_plots,
         progress=not args.no_progress,
-        **({} if args.pursuit_origin is None else {"pursuit_origin_s": args.pursuit_origin}),
+        **controller_knobs(args),
     )  # fmt: skip
     report = evaluate_circuits(cfg)
     print(markdown_table(report["circuits"]))

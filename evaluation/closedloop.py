@@ -28,11 +28,14 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from controller.pure_pursuit_control import (
+    DEFAULT_CURVATURE_PREVIEW_S,
     DEFAULT_GAMMA_S,
     DEFAULT_PURSUIT_ORIGIN_S,
     DEFAULT_SPEED_PREVIEW_S,
     DEFAULT_SPEED_REFERENCE,
+    DEFAULT_STEERING,
     PursuitParams,
+    Steering,
 )
 from protocol.errors import UsageError
 
@@ -55,6 +58,8 @@ class ClosedLoopConfig(BaseModel):
     speed_reference: Literal["lookahead", "preview"] = DEFAULT_SPEED_REFERENCE
     speed_preview_s: float = Field(default=DEFAULT_SPEED_PREVIEW_S, ge=0, le=2.0)
     pursuit_origin_s: float = Field(default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5)
+    steering: Steering = DEFAULT_STEERING
+    curvature_preview_s: float = Field(default=DEFAULT_CURVATURE_PREVIEW_S, ge=0, le=1.0)
     crash_m: float = 8.0
     until_failure: bool = Field(default=False, description="end each run at its first boundary failure (longevity)")
     out: Path = Path("runs/eval-closedloop")
@@ -94,6 +99,8 @@ class TrajectoryPilot:
             speed_reference=cfg.speed_reference,
             speed_preview_s=cfg.speed_preview_s,
             pursuit_origin_s=cfg.pursuit_origin_s,
+            steering=cfg.steering,
+            curvature_preview_s=cfg.curvature_preview_s,
             wheelbase_m=vehicle.wheelbase_m,
             max_steer_rad=vehicle.max_steer_rad,
         )

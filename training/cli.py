@@ -7,6 +7,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from evaluation.cli import add_controller_arguments, controller_knobs
 from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int, size_arg, unit_float
 from protocol.errors import UsageError
 from simulator.cli import TRACK_HELP
@@ -157,13 +158,7 @@ def register(subparsers) -> None:
         help="m further inside the limits than the racing line for the expert's line (labels, takeovers; "
         "default 0): room for the model's own path error",
     )
-    p.add_argument(
-        "--pursuit-origin",
-        type=nonneg_float,
-        default=None,
-        help="the pilot's controller: start the pursuit arc this long along the curve (s; default 0, the paper's "
-        "pursuit from the car; see docs/controller.md)",
-    )
+    add_controller_arguments(p)  # the pilot's controller: --pursuit-origin, --steering, --curvature-preview
     p.add_argument(
         "--start-between",
         type=nonneg_float,
@@ -268,7 +263,7 @@ def _dagger(args) -> int:
         seed=args.seed, speed_min=args.speed_min, speed_max=args.speed_max, expert_share=args.expert_share,
         takeover_m=args.takeover, val_sessions=args.val_sessions, colour_jitter=args.colour_jitter,
         looks=args.looks, label_speed=args.label_speed, label_margin_m=args.label_margin,
-        **({} if args.pursuit_origin is None else {"pursuit_origin_s": args.pursuit_origin}),
+        **controller_knobs(args),
         start_m=tuple(args.start_between) if args.start_between else None, progress=not args.no_progress,
     )  # fmt: skip
     manifest = dagger(cfg)

@@ -23,7 +23,13 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from controller.pure_pursuit_control import DEFAULT_GAMMA_S, DEFAULT_PURSUIT_ORIGIN_S
+from controller.pure_pursuit_control import (
+    DEFAULT_CURVATURE_PREVIEW_S,
+    DEFAULT_GAMMA_S,
+    DEFAULT_PURSUIT_ORIGIN_S,
+    DEFAULT_STEERING,
+    Steering,
+)
 from protocol.errors import UsageError
 
 LabelSpeed = Literal["current", "expert"]
@@ -55,6 +61,8 @@ class DaggerConfig(BaseModel):
     pursuit_origin_s: float = Field(
         default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5, description="the pilot's controller (controller docs, step 3)"
     )
+    steering: Steering = Field(default=DEFAULT_STEERING, description="the pilot's controller (controller docs, step 4)")
+    curvature_preview_s: float = Field(default=DEFAULT_CURVATURE_PREVIEW_S, ge=0, le=1.0)
     label_speed: LabelSpeed = Field(
         default="current",
         description="the labels' pace: current (the expert from the car's own speed) or expert (from the "
@@ -161,7 +169,8 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
         sim.config.vehicle,
         ClosedLoopConfig(
             checkpoint=cfg.checkpoint, gamma_s=cfg.gamma_s, min_lookahead_m=cfg.min_lookahead_m,
-            speed_scale=cfg.speed_scale, pursuit_origin_s=cfg.pursuit_origin_s,
+            speed_scale=cfg.speed_scale, pursuit_origin_s=cfg.pursuit_origin_s, steering=cfg.steering,
+            curvature_preview_s=cfg.curvature_preview_s,
         ),
     )  # fmt: skip
     rng = np.random.default_rng([cfg.seed, index, 13])
@@ -266,6 +275,8 @@ def dagger(cfg: DaggerConfig) -> dict:
         "label_speed": cfg.label_speed,
         "label_margin_m": cfg.label_margin_m,
         "pursuit_origin_s": cfg.pursuit_origin_s,
+        "steering": cfg.steering,
+        "curvature_preview_s": cfg.curvature_preview_s,
         "start_m": list(cfg.start_m) if cfg.start_m else None,
         "recordings": names,
         "recording_frames": [len(p["arrays"]["speed"]) for p in per],

@@ -12,7 +12,14 @@ from hypothesis import strategies as st
 
 from controller.ego_motion import YawRateEstimator, arc_displacement, dead_reckon, ego_speed
 from controller.failsafe import FailSafeRules
-from controller.pure_pursuit_control import PursuitParams, control, lookahead_distance, sample_prediction, track
+from controller.pure_pursuit_control import (
+    PursuitParams,
+    control,
+    curve_curvature,
+    lookahead_distance,
+    sample_prediction,
+    track,
+)
 from controller.speed_law import BangBang, PiSpeed
 from protocol import bezier
 from protocol.messages import Telemetry, Vec3
@@ -92,6 +99,59 @@ def test_the_pursuit_origin_asks_for_the_curvature_the_corner_tightens_to():
     ]
     assert math.atan(P.wheelbase_m / 70) < angles[0] < angles[1] < angles[2] < angles[3] < math.atan(P.wheelbase_m / 40)
     assert angles[0] < math.atan(P.wheelbase_m / 60)  # from the car: not much more than its own 1/70
+
+
+CURVATURE = replace(P, steering="curvature")
+
+
+@settings(deadline=None)
+@given(st.floats(40.0, 1000.0), st.floats(5.0, 60.0), st.floats(0.0, 0.5), st.booleans())
+def test_curvature_steering_on_a_circle_is_the_circles_arc(radius, speed, preview, left):
+    """On a corner of constant radius, curvature steering asks what pure pursuit asks: the arc of radius R."""
+    length = speed * 1.4
+    assume(length < 0.5 * math.pi * radius)
+    tr = track(arc(radius, length, left=left), 1.4, speed, replace(CURVATURE, curvature_preview_s=preview))
+    assert abs(tr.steering_angle_rad) == pytest.approx(math.atan(P.wheelbase_m / radius), rel=1e-2)
+    assert (tr.steer > 0) == left
+
+
+@settings(deadline=None)
+@given(st.floats(1 / 300, 1 / 30), st.floats(-1 / 100, 1 / 100), st.floats(20.0, 120.0), st.floats(0.0, 1.4))
+def test_curve_curvature_reads_a_clothoid_where_it_is(k0, dk, length, at_s):
+    """The curvature at time t of a path whose curvature changes linearly along it (the Bézier is fitted
+    uniformly in time, so parameter = time / horizon)."""
+    k1 = k0 + dk
+    cp = tightening(k0, k1, length)
+    assert curve_curvature(cp, at_s / 1.4) == pytest.approx(k0 + (k1 - k0) * at_s / 1.4, abs=1.5e-3)
+
+
+def test_curvature_steering_asks_for_the_curvature_the_path_reaches_after_the_preview():
+    """The tightening corner above (R 70 m now, 40 m at the end): pure pursuit from the car asks for
+    about the curvature the car has; curvature steering asks for the path's curvature that long later,
+    more the later it reads, and none of it depends on the lookahead."""
+    speed, horizon = 32.0, 1.4
+    cp = tightening(1 / 70, 1 / 40, speed * horizon)
+    pursuit = track(cp, horizon, speed, replace(P, gamma=0.3)).steering_angle_rad
+    for gamma in (0.3, 0.6, 1.0):
+        read = [
+            track(cp, horizon, speed, replace(CURVATURE, gamma=gamma, curvature_preview_s=t)).steering_angle_rad
+            for t in (0.15, 0.5, 1.0)
+        ]
+        expected = [math.atan(P.wheelbase_m * (1 / 70 + (1 / 40 - 1 / 70) * t / horizon)) for t in (0.15, 0.5, 1.0)]
+        assert read == pytest.approx(expected, rel=0.05)
+        assert pursuit < read[1] < read[2]
+
+
+def test_curvature_steering_reads_from_where_the_car_is_now():
+    """With latency the car has moved along the curve: the preview counts from its place there, so a
+    straight that turns later is read later."""
+    speed, horizon = 30.0, 1.4
+    s = np.linspace(0.0, speed * horizon, 400)
+    bend = np.where(s > 20.0, (s - 20.0) ** 2 / 400.0, 0.0)  # straight for 20 m, then curving left
+    cp = bezier.fit(np.stack([s, bend], axis=-1), 7)
+    params = replace(CURVATURE, curvature_preview_s=0.3)
+    now, later = (track(cp, horizon, speed, params, latency_s=lat).steering_angle_rad for lat in (0.0, 0.4))
+    assert abs(now) < 0.2 * later
 
 
 def test_pure_pursuit_steering_matches_the_arc_geometry():

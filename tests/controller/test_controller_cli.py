@@ -47,6 +47,21 @@ def test_the_pursuit_origin_reaches_the_settings():
     assert json.loads(r.stdout)["pursuit_origin_s"] == 0.1
 
 
+def test_the_steering_flags_reach_the_settings():
+    defaults = json.loads(run_cli("controller", "--print-config").stdout)
+    assert (defaults["steering"], defaults["curvature_preview_s"]) == ("pursuit", 0.15)  # the paper's
+    r = run_cli("controller", "--steering", "curvature", "--curvature-preview", "0.2", "--print-config")
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert (got["steering"], got["curvature_preview_s"]) == ("curvature", 0.2)
+    assert_usage_error(run_cli("controller", "--steering", "arc", "--print-config"), "--steering", "invalid choice")
+    assert_usage_error(
+        run_cli("controller", "--curvature-preview", "3", "--print-config"),
+        "curvature_preview_s",
+        "less than or equal to 1",
+    )
+
+
 def test_the_speed_reference_flags_reach_the_settings():
     r = run_cli("controller", "--speed-reference", "lookahead", "--speed-preview", "0.25", "--print-config")
     assert r.returncode == 0, r.stderr

@@ -43,6 +43,8 @@ def test_a_missing_checkpoint(tmp_path):
         (("--pilot", "oracle"), ("--pilot", "invalid choice")),
         (("--expert-margin", "-1"), ("--expert-margin", "not a number ≥ 0")),
         (("--pursuit-origin", "-0.1"), ("--pursuit-origin", "not a number ≥ 0")),
+        (("--steering", "arc"), ("--steering", "invalid choice")),
+        (("--curvature-preview", "-1"), ("--curvature-preview", "not a number ≥ 0")),
     ],
 )
 def test_bad_numbers_name_the_flag(tmp_path, args, needles):
@@ -76,6 +78,10 @@ def test_the_pursuit_origin_reaches_the_controller():
     assert default.pursuit_origin_s == 0.0
     cfg = ClosedLoopConfig(checkpoint=Path("unused.pt"), pursuit_origin_s=0.1)
     assert TrajectoryPilot(md, VehicleConfig(), cfg).params.pursuit_origin_s == 0.1
+    assert (default.steering, default.curvature_preview_s) == ("pursuit", 0.15)
+    cfg = ClosedLoopConfig(checkpoint=Path("unused.pt"), steering="curvature", curvature_preview_s=0.2)
+    p = TrajectoryPilot(md, VehicleConfig(), cfg).params
+    assert (p.steering, p.curvature_preview_s) == ("curvature", 0.2)
 
 
 def test_the_speed_reference_reaches_the_controller():
