@@ -157,13 +157,14 @@ def test_dagger_cli_writes_expert_paced_labels(tmp_path):
     r = run_cli(
         "dagger", str(SHIPPED), "--out", str(out), "--sessions", "1", "--val-sessions", "0", "--seconds", "0.5",
         "--speed-min", "1.0", "--label-speed", "expert", "--label-margin", "0.8", "--pursuit-origin", "0.05",
-        "--no-progress",
+        "--steering", "curvature", "--no-progress",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["label_speed"] == "expert"
     assert manifest["label_margin_m"] == 0.8
     assert manifest["pursuit_origin_s"] == 0.05  # the recipe names the pilot's controller
+    assert (manifest["steering"], manifest["curvature_preview_s"]) == ("curvature", 0.15)
     ds = LabelledDataset.open(out)
     start = np.linalg.norm(ds.arrays["velocities"][:, 0], axis=1)
     # the session starts at 40 m/s on a piece of the circuit the expert takes faster: the labels start at its pace
