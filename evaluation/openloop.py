@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.errors import UsageError
+from training.dataset import SHARP_CORNER_SIDE_M, sharp_corners
 
 PAPER_TABLE = {"pilotnet": (0.179, 0.317), "cnn_lstm": (0.184, 0.302)}
 
@@ -64,6 +65,21 @@ def trajectory_errors(model, pred: np.ndarray, positions: np.ndarray, velocities
     }
 
 
+def corner_turn_ratio(pred_path: np.ndarray, true_path: np.ndarray, side_m: float = SHARP_CORNER_SIDE_M):
+    """(ratio, windows): how far the predicted paths end to the side, as a share of the labels', over the
+    windows whose label ends more than ``side_m`` to the side (None when there are none).
+
+    Why: the mean errors hide the one that crashes cars. 1.0 turns as far as the expert; a model that
+    regresses to the mean in corners scores below 1 even on its own training frames, and a car driven
+    by it runs wide in exactly the corners that matter.
+    """
+    y_true, y_pred = true_path[:, -1, 1], pred_path[:, -1, 1]
+    sharp = sharp_corners(true_path, side_m)
+    if not sharp.any():
+        return None, 0
+    return float(np.sum(np.sign(y_true[sharp]) * y_pred[sharp]) / np.sum(np.abs(y_true[sharp]))), int(sharp.sum())
+
+
 def evaluate_model(checkpoint: Path, ds, split: str, limit: int, batch_size: int) -> tuple[dict, dict]:
     from inference_server.models.registry import configuration_name, load_checkpoint
     from training.losses import controls_target
@@ -95,23 +111,28 @@ def evaluate_model(checkpoint: Path, ds, split: str, limit: int, batch_size: int
         for k in ("ade", "fde", "vel", "lateral"):
             row[f"{k}_m" if k != "vel" else "vel_mps"] = float(np.mean(e[k]))
         row["ade_p95_m"] = float(np.quantile(e["ade"], 0.95))
+        row["sharp_turn_ratio"], row["sharp_windows"] = corner_turn_ratio(e["pred_path"], e["true_path"])
         detail.update(e)
     return row, detail
 
 
 def markdown_table(rows: list[dict]) -> str:
     lines = ["| model | checkpoint | samples | RMSE steering | RMSE throttle | ADE (m) | FDE (m) | velocity err (m/s) "
-             "| paper RMSE st/th |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]  # fmt: skip
+             "| sharp-corner turn (windows) | paper RMSE st/th |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]  # fmt: skip
 
     def f(v):
         return "—" if v is None else f"{v:.3f}"
+
+    def turn(r):
+        ratio = r.get("sharp_turn_ratio")
+        return "—" if ratio is None else f"{ratio:.2f} ({r['sharp_windows']})"
 
     for r in rows:
         paper = PAPER_TABLE.get(r["model"])
         lines.append(
             f"| {r['model']} | {r['checkpoint']} | {r['samples']} | {f(r.get('steer_rmse'))} | {f(r.get('throttle_rmse'))} | "
-            f"{f(r.get('ade_m'))} | {f(r.get('fde_m'))} | {f(r.get('vel_mps'))} | "
+            f"{f(r.get('ade_m'))} | {f(r.get('fde_m'))} | {f(r.get('vel_mps'))} | {turn(r)} | "
             f"{'{:.3f} / {:.3f}'.format(*paper) if paper else '—'} |"
         )
     return "\n".join(lines)

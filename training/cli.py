@@ -106,6 +106,11 @@ def register(subparsers) -> None:
     p.add_argument("--mirror", type=unit_float, default=0.5, help="probability of a mirrored sample")
     p.add_argument("--jitter", type=unit_float, default=0.2, help="colour jitter strength")
     p.add_argument(
+        "--corner-weight", type=nonneg_float, default=0.0, metavar="W",
+        help="draw windows that end in a sharp corner (label > 10 m to the side) 1 + W times as often "
+        "(default 0: uniform; evaluate-openloop's sharp-corner turn shows what it buys)",
+    )  # fmt: skip
+    p.add_argument(
         "--max-steps", type=nonneg_int, default=0, help="stop after this many optimizer steps (0 = no limit)"
     )
     p.add_argument("--train-limit", type=nonneg_int, default=0, help="training windows per epoch (0 = all)")
@@ -243,7 +248,7 @@ def _train(args) -> int:
         model=args.model, data=args.data, out=args.out or Path("runs/train") / args.model, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay, optimizer=args.optimizer,
         schedule=args.schedule, bf16=args.bf16, device=args.device, threads=args.threads, seed=args.seed,
-        mirror=args.mirror, jitter=args.jitter, max_steps=args.max_steps, train_limit=args.train_limit,
+        mirror=args.mirror, jitter=args.jitter, corner_weight=args.corner_weight, max_steps=args.max_steps, train_limit=args.train_limit,
         val_limit=args.val_limit, resume=args.resume, checkpoint_minutes=args.checkpoint_minutes, order=args.order, hidden_size=args.hidden_size,
         extra_calls=args.extra_calls, conv3d_width=args.conv3d_width, num_waypoints=args.num_waypoints,
         dropout=args.dropout, model_id=args.model_id, init=args.init, progress=not args.no_progress,

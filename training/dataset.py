@@ -29,6 +29,16 @@ import numpy as np
 
 from protocol.errors import UsageError
 
+# A window is a sharp corner when its label ends this far to the side (m): at the 1.4 s horizon, the
+# corners where every model so far left the real circuits (docs/models.md, "Curvature steering").
+SHARP_CORNER_SIDE_M = 10.0
+
+
+def sharp_corners(positions: np.ndarray, side_m: float = SHARP_CORNER_SIDE_M) -> np.ndarray:
+    """(N,) bool: the labels (N, K, 2) that end more than ``side_m`` to either side."""
+    return np.abs(positions[:, -1, 1]) > side_m
+
+
 FORMAT_VERSION = 1
 ARRAYS = ("positions", "velocities", "bezier", "controls", "speed", "session_time", "recording", "segment")
 OPTIONAL = ("capture_ns",)  # the agent clock of each frame (recordings only)

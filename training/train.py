@@ -26,7 +26,7 @@ from inference_server.models.base import DrivingModel, ModelMetadata, read_check
 from inference_server.models.registry import CONFIGURATION_NAMES, build_model, default_metadata
 from protocol.errors import UsageError
 from training import augment
-from training.dataset import LabelledDataset
+from training.dataset import LabelledDataset, sharp_corners
 from training.losses import model_loss, waypoint_targets
 
 Optim = Literal["adamw", "sgd"]
@@ -53,6 +53,13 @@ class TrainConfig(BaseModel):
     threads: int = Field(default=0, ge=0, description="torch intra-op threads (0 = leave torch's default)")
     seed: int = 0
     mirror: float = Field(default=0.5, ge=0, le=1, description="probability of a mirrored sample")
+    corner_weight: float = Field(
+        default=0.0,
+        ge=0,
+        le=50,
+        description="draw windows whose label ends in a sharp corner (> 10 m to the side) 1 + this many times "
+        "as often (0: uniform): the mean loss lets a model give up the few frames that crash cars",
+    )
     jitter: float = Field(default=0.2, ge=0, le=1, description="colour jitter strength")
     max_steps: int = Field(default=0, ge=0, description="stop after this many optimizer steps (0 = no limit)")
     train_limit: int = Field(default=0, ge=0, description="use at most this many training windows per epoch")
@@ -139,6 +146,14 @@ def _metadata(cfg: TrainConfig, ds: LabelledDataset) -> ModelMetadata:
     overrides["mean"] = tuple(float(v) for v in px.mean(0))
     overrides["std"] = tuple(float(max(v, 1e-3)) for v in px.std(0))
     return default_metadata(cfg.model, **overrides)
+
+
+def corner_draw_probabilities(ds: LabelledDataset, starts: np.ndarray, run: int, weight: float) -> np.ndarray:
+    """Each run's draw probability, ∝ 1 + ``weight`` × the share of its windows that end in a sharp corner."""
+    sharp = sharp_corners(ds.arrays["positions"]).astype(np.float64)
+    share = np.mean([sharp[starts + k] for k in range(run)], axis=0)
+    w = 1.0 + weight * share
+    return w / w.sum()
 
 
 def _warm_start_metadata(metadata: ModelMetadata, model: str, init: Path) -> ModelMetadata:
@@ -332,6 +347,7 @@ def train(cfg: TrainConfig) -> dict:
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if device.type == "cuda" else None)
     runs_per_batch = max(1, cfg.batch_size // run)
+    draw_p = corner_draw_probabilities(ds, starts, run, cfg.corner_weight) if cfg.corner_weight > 0 else None
 
     per_epoch = min(len(starts) * run, cfg.train_limit) if cfg.train_limit else len(starts) * run
     if run > 1 and not cfg.train_limit:
@@ -362,7 +378,8 @@ def train(cfg: TrainConfig) -> dict:
             start_epoch = int(state["epoch"])
 
     recipe = {
-        "recipe": f"{cfg.optimizer} lr={cfg.lr} {cfg.schedule} bs={cfg.batch_size} bf16={cfg.bf16}",
+        "recipe": f"{cfg.optimizer} lr={cfg.lr} {cfg.schedule} bs={cfg.batch_size} bf16={cfg.bf16}"
+        + (f" corner_weight={cfg.corner_weight:g}" if cfg.corner_weight else ""),
         "dataset": str(ds.manifest.get("name", ds.root.name)),
         "data": " ".join(str(d) for d in cfg.data),
         "tracks": ",".join(sorted({str(m.get("track", "?")) for m in ds.manifest.get("recording_metadata", [])})),
@@ -424,6 +441,9 @@ def train(cfg: TrainConfig) -> dict:
             order = np.fromiter(iter(sampler), dtype=np.int64)
         else:
             order = torch.randperm(len(starts), generator=sampler_gen).numpy()
+        if draw_p is not None:  # with replacement, the same draw on every rank, each taking its share
+            order = np.random.default_rng([cfg.seed, epoch, 71]).choice(len(starts), size=len(starts), p=draw_p)
+            order = order[rank::world]
         order = order[: math.ceil(per_epoch / world / run)]
         running, nb = 0.0, 0
         if mid_epoch is not None and epoch == start_epoch:

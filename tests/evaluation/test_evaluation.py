@@ -17,6 +17,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 from torch import nn
 
 from evaluation.closedloop import ClosedLoopConfig, evaluate_closedloop
@@ -98,6 +100,13 @@ def test_openloop_metrics_of_constant_models_match_a_hand_calculation(checkpoint
     assert row["fde_m"] == pytest.approx(d[:, -1].mean(), rel=1e-4)
     assert row["vel_mps"] == pytest.approx(np.linalg.norm(curve_v - vel, axis=-1).mean(), rel=1e-4)
     assert row["lateral_m"] == pytest.approx(np.abs(curve[:, 1] - pos[..., 1]).mean(), rel=1e-4)
+    sharp = np.abs(pos[:, -1, 1]) > 10.0
+    assert row["sharp_windows"] == int(sharp.sum())
+    if sharp.any():
+        y, yp = pos[sharp, -1, 1], curve[-1, 1]
+        assert row["sharp_turn_ratio"] == pytest.approx(np.sum(np.sign(y) * yp) / np.sum(np.abs(y)), rel=1e-4)
+    else:
+        assert row["sharp_turn_ratio"] is None
 
     # waypoints: the labels linearly interpolated to the P waypoint times, velocity by finite differences
     t_lab, t_wp = np.linspace(0.0, horizon, k), np.linspace(0.0, horizon, len(WP))
@@ -306,3 +315,25 @@ def test_the_expert_pilot_needs_a_trajectory_model(checkpoints, tmp_path):
     _, _, paths = checkpoints
     with pytest.raises(UsageError, match=r"--pilot expert .* waypoint or Bézier"):
         evaluate_closedloop(ClosedLoopConfig(checkpoint=paths[0], pilot="expert", out=tmp_path / "x", progress=False))
+
+
+@given(
+    st.lists(st.floats(-40.0, 40.0).filter(lambda y: abs(y) > 10.5), min_size=1, max_size=20),
+    st.floats(0.0, 2.0),
+    st.lists(st.floats(-9.9, 9.9), max_size=10),
+)
+def test_the_sharp_corner_turn_ratio_is_the_share_of_the_labels_side_reached(sides, k, gentle):
+    """A model whose paths end k times as far to the side as the labels' scores k; windows that end less
+    than 10 m to the side do not count, whatever the model does there."""
+    from evaluation.openloop import corner_turn_ratio
+
+    ends = np.array(sides + gentle)
+    true = np.zeros((len(ends), 5, 2))
+    true[:, -1, 1] = ends
+    pred = true.copy()
+    pred[:, -1, 1] *= k
+    pred[len(sides) :, -1, 1] = -50.0  # wild in the gentle windows: ignored
+    ratio, n = corner_turn_ratio(pred, true)
+    assert n == len(sides)
+    assert ratio == pytest.approx(k, abs=1e-9)
+    assert corner_turn_ratio(pred[len(sides) :], true[len(sides) :]) == (None, 0)

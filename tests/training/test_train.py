@@ -196,3 +196,30 @@ def test_a_run_killed_mid_epoch_resumes_where_it_stood(tiny, tmp_path):
     rows = list(csv.DictReader((out / "log.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [0]
     assert float(rows[0]["elapsed_s"]) >= float(b["elapsed_s"]) - 1e-6 > 0
+
+
+def test_corner_weight_draws_sharp_corners_that_many_times_as_often(tiny):
+    """A run whose windows all end in a sharp corner is drawn 1 + W times as often as a straight one, a
+    run half in one 1 + W/2 times; uniform without a weight."""
+    from training.dataset import sharp_corners
+    from training.train import corner_draw_probabilities
+
+    ds = LabelledDataset.open(tiny)
+    ds.arrays["positions"] = ds.arrays["positions"].copy()
+    n, run = len(ds.arrays["positions"]), 2
+    ds.arrays["positions"][:, -1, 1] = np.where(np.arange(n) % 4 < 2, 12.0, 3.0)  # frames 0, 1 sharp; 2, 3 not …
+    assert sharp_corners(ds.arrays["positions"]).sum() == (np.arange(n) % 4 < 2).sum()
+    starts = np.array([0, 1, 2, 4])  # all sharp, half, none, all
+    p = corner_draw_probabilities(ds, starts, run, weight=4.0)
+    assert p.sum() == pytest.approx(1.0)
+    assert p / p[2] == pytest.approx([5.0, 3.0, 1.0, 5.0])
+    assert corner_draw_probabilities(ds, starts, run, weight=0.0) == pytest.approx(np.full(4, 0.25))
+
+
+def test_a_corner_weighted_run_trains_and_names_its_weight(tiny, tmp_path):
+    base = dict(model="bezier_no3d", data=tiny, batch_size=8, train_limit=16, progress=False, val_limit=8)
+    summary = train(TrainConfig(out=tmp_path / "w", epochs=1, corner_weight=3.0, **base))
+    assert summary["steps"] >= 1
+    assert "corner_weight=3" in load_checkpoint(summary["best"]).metadata.training["recipe"]
+    with pytest.raises(ValueError, match="corner_weight"):
+        TrainConfig(out=tmp_path / "bad", corner_weight=-1.0, **base)
