@@ -30,7 +30,8 @@ import numpy as np
 from protocol.errors import UsageError
 
 # A window is a sharp corner when its label ends this far to the side (m): at the 1.4 s horizon, the
-# corners where every model so far left the real circuits (docs/models.md, "Curvature steering").
+# corners where every model before corner weighting left the real circuits (docs/models.md, "Curvature
+# steering and corner-weighted training").
 SHARP_CORNER_SIDE_M = 10.0
 
 
