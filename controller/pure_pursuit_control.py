@@ -42,8 +42,9 @@ DEFAULT_SPEED_PREVIEW_S = 0.1
 DEFAULT_PURSUIT_ORIGIN_S = 0.0
 # How the wheel angle is chosen: "pursuit" is the paper's arc through the lookahead point; "curvature"
 # steers for the curve's own curvature a little ahead (see curvature_steering_angle). Perfect
-# predictions, one flying lap of each real trackfile: pursuit from the car leaves the track 7-8 times
-# (Australia, Russia) or crashes (Spain, Britain); curvature at 0.15 s never leaves it (docs/controller.md).
+# predictions (evaluate-circuits --pilot expert), a standing lap of each of nine circuits: pursuit leaves
+# three real trackfiles 7-10 times and crashes on Britain; curvature at 0.15 s never leaves the track
+# (docs/controller.md, "Curvature steering").
 Steering = Literal["pursuit", "curvature"]
 DEFAULT_STEERING: Steering = "pursuit"
 DEFAULT_CURVATURE_PREVIEW_S = 0.15
@@ -212,7 +213,7 @@ def track(
     rear = np.array([params.rear_axle_offset_m, 0.0])
     frame, pts = frame + rear, pts + rear
     idx = origin + pure_pursuit.select_lookahead(frame[origin:], la)
-    if params.steering == "curvature":
+    if params.steering == "curvature":  # curvature survives the dead reckoning's rigid move: read it off the curve
         delta = curvature_steering_angle(control_points, start, horizon_s, params)
     else:
         delta = pure_pursuit.steering_angle(frame[idx], params.wheelbase_m)
