@@ -129,6 +129,14 @@ def register(subparsers) -> None:
     p.set_defaults(func=_run)
 
 
+def _steering(settings: ControllerSettings) -> str:
+    if settings.steering is None:
+        return "the model's steering (pursuit if it names none)"
+    if settings.steering == "curvature":
+        return f"curvature steering {settings.curvature_preview_s:g} s ahead"
+    return "pursuit steering"
+
+
 def _speed_reference(settings: ControllerSettings) -> str:
     if settings.speed_reference == "lookahead":
         return "at the lookahead point"
@@ -215,7 +223,7 @@ def _run(args: argparse.Namespace) -> int:
         node.start()
         print(
             f"deepracing controller: car {settings.car}, {settings.speed_law} speed law on the speed "
-            f"{_speed_reference(settings)} × {_speed_scale(settings)}, gamma {settings.gamma:g} s, "
+            f"{_speed_reference(settings)} × {_speed_scale(settings)}, {_steering(settings)}, gamma {settings.gamma:g} s, "
             f"wheelbase {settings.wheelbase_m:g} m, stale after {settings.stale_after_ms:g} ms; Zenoh "
             f"{settings.zenoh.mode} listen={settings.zenoh.listen or '-'} connect={settings.zenoh.connect or '-'}",
             flush=True,

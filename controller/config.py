@@ -17,10 +17,9 @@ from controller.pure_pursuit_control import (
     DEFAULT_PURSUIT_ORIGIN_S,
     DEFAULT_SPEED_PREVIEW_S,
     DEFAULT_SPEED_REFERENCE,
-    DEFAULT_STEERING,
-    Steering,
 )
 from protocol import keys
+from protocol.messages import Steering
 from protocol.settings import LayeredSettings
 from protocol.zenoh_config import ZenohSettings
 
@@ -47,10 +46,11 @@ class ControllerSettings(LayeredSettings):
         description="the pursuit arc starts from the curve's own pose this long after the car's place on it "
         "(0 = from the car, the paper's): a path's first tenths are the car's present motion",
     )
-    steering: Steering = Field(
-        default=DEFAULT_STEERING,
+    steering: Steering | None = Field(
+        default=None,
         description="pursuit: the arc through the lookahead point (the paper's); curvature: the wheel angle of "
-        "the curve's own curvature curvature_preview_s ahead (tracks tightening corners)",
+        "the curve's own curvature curvature_preview_s ahead (tracks tightening corners); default: the one the "
+        "checkpoint was trained through, carried in each prediction (pursuit when it names none)",
     )
     curvature_preview_s: float = Field(
         default=DEFAULT_CURVATURE_PREVIEW_S,

@@ -377,11 +377,15 @@ class ControllerNode:
         return pred.received_ns if here is None else here
 
     def _params_for(self, msg: Prediction) -> PursuitParams:
-        """The pursuit parameters with the checkpoint's speed calibration, unless the settings give one."""
-        if self.s.speed_scale is not None or msg.speed_scale in (None, self.params.speed_scale):
+        """The pursuit parameters with the checkpoint's speed calibration and steering law, unless the
+        settings give their own."""
+        scale = msg.speed_scale if self.s.speed_scale is None and msg.speed_scale is not None else None
+        steering = msg.steering if self.s.steering is None and msg.steering is not None else None
+        want = (scale or self.params.speed_scale, steering or self.params.steering)
+        if want == (self.params.speed_scale, self.params.steering):
             return self.params
-        if self._model_params is None or self._model_params.speed_scale != msg.speed_scale:
-            self._model_params = replace(self.params, speed_scale=msg.speed_scale)
+        if self._model_params is None or (self._model_params.speed_scale, self._model_params.steering) != want:
+            self._model_params = replace(self.params, speed_scale=want[0], steering=want[1])
         return self._model_params
 
     def _follow(self, pred: _PredictionIn, tel: Telemetry, yaw_rate: float, now: int, dt: float) -> Command:

@@ -25,6 +25,7 @@ import numpy as np
 from controller.ego_motion import dead_reckon
 from controller.speed_law import SpeedLaw
 from protocol import bezier, pure_pursuit
+from protocol.messages import Steering
 
 # The lookahead γ (s): tuned for the shipped model on the built-in circuit (2 laps each, 2026-12-17):
 # γ 0.3 → 1 boundary failure a lap in the hairpin, BFS 0.20 m, 84.2 s; 0.4 → none, 82.0 s; 0.5 → none,
@@ -45,7 +46,6 @@ DEFAULT_PURSUIT_ORIGIN_S = 0.0
 # predictions (evaluate-circuits --pilot expert), a standing lap of each of nine circuits: pursuit leaves
 # three real trackfiles 7-10 times and crashes on Britain; curvature at 0.15 s never leaves the track
 # (docs/controller.md, "Curvature steering").
-Steering = Literal["pursuit", "curvature"]
 DEFAULT_STEERING: Steering = "pursuit"
 DEFAULT_CURVATURE_PREVIEW_S = 0.15
 
@@ -88,7 +88,7 @@ class PursuitParams:
             speed_preview_s=s.speed_preview_s,
             rear_axle_offset_m=s.rear_axle_offset_m,
             pursuit_origin_s=s.pursuit_origin_s,
-            steering=s.steering,
+            steering=DEFAULT_STEERING if s.steering is None else s.steering,
             curvature_preview_s=s.curvature_preview_s,
             max_reference_speed_mps=s.max_reference_speed_mps,
             traction_cap=s.traction_cap,

@@ -48,7 +48,7 @@ class CircuitsConfig(BaseModel):
     looks: Literal["plain", "varied"] = "plain"
     speed_scale: float | None = Field(default=None, gt=0, description="default: the checkpoint's calibration")
     pursuit_origin_s: float = Field(default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5, description="the controller's")
-    steering: Steering = Field(default=DEFAULT_STEERING, description="the controller's")
+    steering: Steering | None = Field(default=None, description="default: the checkpoint's (pursuit if none)")
     curvature_preview_s: float = Field(
         default=DEFAULT_CURVATURE_PREVIEW_S, ge=0, le=1.0, description="the controller's"
     )
@@ -81,7 +81,7 @@ def _command(cfg: CircuitsConfig, track: str, out: Path) -> list[str]:
         sys.executable, "-m", "launcher.main", "evaluate-closedloop", str(cfg.checkpoint), "--track", track,
         "--laps", str(cfg.laps), "--runs", str(cfg.runs), "--max-seconds", repr(cfg.max_seconds),
         "--seed", str(cfg.seed), "--looks", cfg.looks, "--speed-scale", repr(cfg.speed_scale),
-        "--pursuit-origin", repr(cfg.pursuit_origin_s), "--steering", cfg.steering,
+        "--pursuit-origin", repr(cfg.pursuit_origin_s), *(("--steering", cfg.steering) if cfg.steering else ()),
         "--curvature-preview", repr(cfg.curvature_preview_s),
         "--threads", str(cfg.threads), "--pilot", cfg.pilot, "--expert-margin", repr(cfg.expert_margin_m),
         "--no-progress", "--out", str(out),
@@ -158,6 +158,8 @@ def evaluate_circuits(cfg: CircuitsConfig) -> dict:
         raise UsageError("--pilot expert feeds the controller trajectories: give a waypoint or Bézier model")
     if cfg.speed_scale is None:  # the checkpoint's calibration, as evaluate-closedloop takes it
         cfg = cfg.model_copy(update={"speed_scale": model.metadata.speed_scale})
+    if cfg.steering is None:  # the checkpoint's steering law, likewise
+        cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
     if len(set(cfg.tracks)) != len(cfg.tracks):
         raise UsageError(f"--tracks names a circuit twice: {' '.join(cfg.tracks)}")
     tracks = [load_track(t) for t in cfg.tracks]  # every bad name is reported before anything drives

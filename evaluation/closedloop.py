@@ -58,7 +58,7 @@ class ClosedLoopConfig(BaseModel):
     speed_reference: Literal["lookahead", "preview"] = DEFAULT_SPEED_REFERENCE
     speed_preview_s: float = Field(default=DEFAULT_SPEED_PREVIEW_S, ge=0, le=2.0)
     pursuit_origin_s: float = Field(default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5)
-    steering: Steering = DEFAULT_STEERING
+    steering: Steering | None = Field(default=None, description="default: the checkpoint's (pursuit if none)")
     curvature_preview_s: float = Field(default=DEFAULT_CURVATURE_PREVIEW_S, ge=0, le=1.0)
     crash_m: float = 8.0
     until_failure: bool = Field(default=False, description="end each run at its first boundary failure (longevity)")
@@ -99,7 +99,7 @@ class TrajectoryPilot:
             speed_reference=cfg.speed_reference,
             speed_preview_s=cfg.speed_preview_s,
             pursuit_origin_s=cfg.pursuit_origin_s,
-            steering=cfg.steering,
+            steering=(metadata.steering or DEFAULT_STEERING) if cfg.steering is None else cfg.steering,
             curvature_preview_s=cfg.curvature_preview_s,
             wheelbase_m=vehicle.wheelbase_m,
             max_steer_rad=vehicle.max_steer_rad,
@@ -263,6 +263,8 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
         raise UsageError("--pilot expert feeds the controller trajectories: give a waypoint or Bézier model")
     if cfg.speed_scale is None:  # the checkpoint's calibration, recorded in the report as a number
         cfg = cfg.model_copy(update={"speed_scale": model.metadata.speed_scale})
+    if cfg.steering is None:  # the checkpoint's steering law, recorded in the report by name
+        cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
     bar = None
     if cfg.progress:
         from tqdm import tqdm

@@ -47,6 +47,9 @@ class PredictResponse(BaseModel):
     model_id: str
     model_version: str
     speed_scale: float = Field(default=1.0, description="the checkpoint's speed calibration for the controller")
+    steering: Literal["pursuit", "curvature"] = Field(
+        default="pursuit", description="the controller's steering law the checkpoint was trained through"
+    )
     output: Literal["controls", "waypoints", "bezier"]
     horizon_s: float
     order: int | None = Field(description="Bézier degree; None for an end-to-end (controls) model")
@@ -71,6 +74,7 @@ class ModelInfo(BaseModel):
     bezier_order: int | None
     horizon_s: float
     speed_scale: float
+    steering: Literal["pursuit", "curvature"]
     device: str
     accel: str
     checkpoint: str | None
@@ -213,6 +217,7 @@ def build_app(service: Any) -> FastAPI:
                 bezier_order=service.pipeline.order,
                 horizon_s=m.horizon_s,
                 speed_scale=m.speed_scale,
+                steering=m.steering or "pursuit",
                 device=str(e.device),
                 accel=e.accel,
                 checkpoint=str(service.checkpoint) if service.checkpoint else None,

@@ -150,6 +150,7 @@ class Pipeline:
                     model_id=self.meta.model_id or self.meta.architecture,
                     model_version=self.meta.version,
                     speed_scale=self._speed_scale,
+                    steering=self.meta.steering,
                     timing=timing,
                 )
                 pred.publish_time_ns = time.monotonic_ns()
@@ -183,6 +184,7 @@ class Pipeline:
             "model_id": self.meta.model_id or self.meta.architecture,
             "model_version": self.meta.version,
             "speed_scale": self.meta.speed_scale,
+            "steering": self.meta.steering or "pursuit",
             "output": self.meta.output,
             "horizon_s": self.meta.horizon_s,
             "order": self.order,

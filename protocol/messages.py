@@ -10,6 +10,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+# The controller's steering laws (docs/controller.md, step 4): a checkpoint may name the one it was
+# trained through, and the server sends that name with every prediction.
+Steering = Literal["pursuit", "curvature"]
+
 SCHEMA_VERSION = 1
 
 
@@ -118,6 +122,11 @@ class Prediction(_Message):
         description="the checkpoint's speed calibration: the controller multiplies the curve's speed by it "
         "unless it is given a speed scale of its own (absent: 1.0)",
     )
+    steering: Steering | None = Field(
+        default=None,
+        description="the steering law the checkpoint was trained through: the controller uses it unless it is "
+        "given one of its own (absent: pursuit)",
+    )
     publish_time_ns: int = Field(default=0, ge=0, description="server monotonic clock when sent")
     timing: Timing = Field(default_factory=Timing)
 
@@ -131,9 +140,11 @@ class Prediction(_Message):
         return pts
 
     def to_bytes(self) -> bytes:
-        """Without ``speed_scale`` when there is none: the bytes an older controller (which forbids unknown
-        fields) still reads, so only a calibrated checkpoint needs a controller that knows the field."""
-        return self.model_dump_json(exclude={"speed_scale"} if self.speed_scale is None else None).encode()
+        """Without ``speed_scale`` or ``steering`` when there is none: the bytes an older controller (which
+        forbids unknown fields) still reads, so only a checkpoint that carries one needs a controller that
+        knows the field."""
+        unset = {k for k in ("speed_scale", "steering") if getattr(self, k) is None}
+        return self.model_dump_json(exclude=unset or None).encode()
 
     def model_post_init(self, __context: object) -> None:
         if len(self.control_points) != self.order + 1:

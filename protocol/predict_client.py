@@ -66,6 +66,7 @@ class PredictionResult:
     frame_id: int | None = None
     capture_time_ns: int | None = None
     speed_scale: float = 1.0  # the checkpoint's speed calibration (servers before it sent none: 1.0)
+    steering: str = "pursuit"  # the steering law the checkpoint was trained through (servers before it: pursuit)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -82,6 +83,7 @@ class PredictionResult:
             frame_id=body.get("frame_id"),
             capture_time_ns=body.get("capture_time_ns"),
             speed_scale=float(body.get("speed_scale", 1.0)),
+            steering=str(body.get("steering", "pursuit")),
             raw=body,
         )
 

@@ -192,6 +192,11 @@ def register(subparsers) -> None:
         help="set the checkpoint's speed calibration in every file written: the controller multiplies the "
         "curve's speed by K unless told otherwise (default: keep the checkpoint's, 1.0 if it has none)",
     )  # fmt: skip
+    p.add_argument(
+        "--steering", choices=["pursuit", "curvature"], default=None,
+        help="name the controller's steering law this model was trained through in every file written: the "
+        "controller uses it unless told otherwise (default: keep the checkpoint's, pursuit if it names none)",
+    )  # fmt: skip
     p.set_defaults(func=_export)
 
 
@@ -286,6 +291,8 @@ def _export(args) -> int:
     from training.export import export
 
     out = args.out or args.checkpoint.parent
-    result = export(args.checkpoint, out, list(args.format), half=args.half, speed_scale=args.speed_scale)
+    result = export(
+        args.checkpoint, out, list(args.format), half=args.half, speed_scale=args.speed_scale, steering=args.steering
+    )
     print(json.dumps(result, indent=2))
     return 0

@@ -61,7 +61,9 @@ class DaggerConfig(BaseModel):
     pursuit_origin_s: float = Field(
         default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5, description="the pilot's controller (controller docs, step 3)"
     )
-    steering: Steering = Field(default=DEFAULT_STEERING, description="the pilot's controller (controller docs, step 4)")
+    steering: Steering | None = Field(
+        default=None, description="the pilot's controller (controller docs, step 4); default: the checkpoint's"
+    )
     curvature_preview_s: float = Field(default=DEFAULT_CURVATURE_PREVIEW_S, ge=0, le=1.0)
     label_speed: LabelSpeed = Field(
         default="current",
@@ -242,6 +244,8 @@ def dagger(cfg: DaggerConfig) -> dict:
     model = load_checkpoint(cfg.checkpoint)
     if model.metadata.output == "controls":
         raise UsageError("DAgger labels trajectories: give a waypoint or Bézier model, not an end-to-end one")
+    if cfg.steering is None:  # the pilot's own steering law, recorded in the manifest by name
+        cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
     torch.set_num_threads(1)
     bar = None
     if cfg.progress:

@@ -94,10 +94,16 @@ def check_export(model, path: Path, atol: float = 1e-4) -> float:
 
 
 def export(
-    checkpoint: Path, out_dir: Path, formats: list[str], half: bool = False, speed_scale: float | None = None
+    checkpoint: Path,
+    out_dir: Path,
+    formats: list[str],
+    half: bool = False,
+    speed_scale: float | None = None,
+    steering: str | None = None,
 ) -> dict:
-    """``speed_scale`` sets the checkpoint's speed calibration (``ModelMetadata.speed_scale``) in every file
-    written, so the controller that follows this model's curves gets it with each prediction."""
+    """``speed_scale`` sets the checkpoint's speed calibration (``ModelMetadata.speed_scale``) and ``steering``
+    the steering law it was trained through (``ModelMetadata.steering``) in every file written, so the
+    controller that follows this model's curves gets them with each prediction."""
     from inference_server.models.base import MAX_SPEED_SCALE
     from inference_server.models.registry import load_checkpoint
 
@@ -108,11 +114,16 @@ def export(
     model = load_checkpoint(checkpoint)  # CheckpointError (a UsageError) names a foreign file
     if speed_scale is not None:
         model.metadata = model.metadata.model_copy(update={"speed_scale": speed_scale})
+    if steering is not None:
+        if model.metadata.output == "controls":
+            raise UsageError(f"--steering {steering}: {checkpoint} is an end-to-end model; no controller steers for it")
+        model.metadata = model.metadata.model_validate({**model.metadata.model_dump(), "steering": steering})
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = checkpoint.stem
     result: dict = {
         "checkpoint": str(checkpoint),
         "speed_scale": model.metadata.speed_scale,
+        "steering": model.metadata.steering or "pursuit",
         "files": {},
         "max_abs_error": {},
     }

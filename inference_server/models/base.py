@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from protocol.errors import UsageError
+from protocol.messages import Steering
 
 CHECKPOINT_FORMAT = 1
 MAX_SPEED_SCALE = 2.0  # beyond it a speed calibration is a typo, not a trait of the model
@@ -49,6 +50,9 @@ class ModelMetadata(BaseModel):
     # × the curve's speed in the controller: this checkpoint's calibration (``deepracing export
     # --speed-scale``), carried to the controller in every prediction; perfect predictions want 1.0
     speed_scale: float = Field(default=1.0, gt=0, le=MAX_SPEED_SCALE)
+    # the controller's steering law this checkpoint was trained through (``deepracing export --steering``),
+    # carried in every prediction like the calibration; None: pursuit, the paper's
+    steering: Steering | None = None
     extra: dict[str, float | int | str | bool] = Field(default_factory=dict)
     training: dict[str, float | int | str] = Field(default_factory=dict, description="recipe and provenance")
 

@@ -25,6 +25,8 @@ def curve(kind: str, speed: float, horizon: float, order: int) -> list[tuple[flo
     s = speed * horizon * t
     if kind == "straight":
         pts = np.stack([s, np.zeros_like(s)], -1)
+    elif kind == "bend":  # straight for 20 m, then tightening to the left
+        pts = np.stack([s, np.where(s > 20.0, (s - 20.0) ** 2 / 200.0, 0.0)], -1)
     else:
         radius = 150.0
         sign = 1.0 if kind == "left" else -1.0
@@ -38,7 +40,7 @@ def main() -> int:
     ap.add_argument("--car", default="0")
     ap.add_argument("--name", default="fake")
     ap.add_argument("--rate", type=float, default=60.0)
-    ap.add_argument("--curve", choices=["left", "right", "straight"], default="left")
+    ap.add_argument("--curve", choices=["left", "right", "straight", "bend"], default="left")
     ap.add_argument("--speed", type=float, default=40.0, help="speed along the predicted curve (m/s)")
     ap.add_argument("--horizon", type=float, default=1.4)
     ap.add_argument("--order", type=int, default=7)
@@ -46,6 +48,7 @@ def main() -> int:
     ap.add_argument("--delay", type=float, default=0.0, help="seconds alive before the first prediction")
     ap.add_argument("--max-seconds", type=float, default=120.0)
     ap.add_argument("--speed-scale", type=float, default=None, help="the checkpoint calibration to send (default none)")
+    ap.add_argument("--steering", default=None, help="the checkpoint's steering law to send (default none)")
     a = ap.parse_args()
     cfg = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}, "connect": {"endpoints": [a.connect]}}
     session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
@@ -68,6 +71,7 @@ def main() -> int:
             horizon_s=a.horizon,
             model_id="fake",
             speed_scale=a.speed_scale,
+            steering=a.steering,
             publish_time_ns=now,
             timing=Timing(transport_ms=1.0, model_ms=a.pipeline_ms - 1.0, total_ms=a.pipeline_ms),
         )

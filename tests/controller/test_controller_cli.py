@@ -49,7 +49,7 @@ def test_the_pursuit_origin_reaches_the_settings():
 
 def test_the_steering_flags_reach_the_settings():
     defaults = json.loads(run_cli("controller", "--print-config").stdout)
-    assert (defaults["steering"], defaults["curvature_preview_s"]) == ("pursuit", 0.15)  # the paper's
+    assert (defaults["steering"], defaults["curvature_preview_s"]) == (None, 0.15)  # the checkpoint's, else pursuit
     r = run_cli("controller", "--steering", "curvature", "--curvature-preview", "0.2", "--print-config")
     assert r.returncode == 0, r.stderr
     got = json.loads(r.stdout)

@@ -478,3 +478,21 @@ def test_the_checkpoints_speed_scale_reaches_the_speed_law_unless_the_controller
     own.send_signal(signal.SIGTERM)
     out, _ = own.communicate(timeout=10)
     assert "× 1, gamma" in out
+
+
+@pytest.mark.timeout(90)
+def test_the_checkpoints_steering_law_reaches_the_controller_unless_it_sets_its_own(loop):
+    # straight for 20 m, then bending left: pure pursuit's point 24 m ahead is still on the straight, while
+    # curvature steering read 1 s along the curve (40 m) is well into the bend
+    loop.speed = 40.0
+    loop.start_source("--curve", "bend", "--speed", "40", "--steering", "curvature")
+    follows = loop.start_controller("--curvature-preview", "1.0")
+    assert all(c.steer > 0.05 for c in _pedals_after(loop, time.monotonic_ns()))
+    follows.send_signal(signal.SIGTERM)
+    out, _ = follows.communicate(timeout=10)
+    assert "the model's steering" in out
+    own = loop.start_controller("--steering", "pursuit", "--curvature-preview", "1.0")
+    assert all(abs(c.steer) < 0.02 for c in _pedals_after(loop, time.monotonic_ns()))
+    own.send_signal(signal.SIGTERM)
+    out, _ = own.communicate(timeout=10)
+    assert "pursuit steering" in out

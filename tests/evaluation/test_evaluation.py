@@ -216,6 +216,24 @@ def test_closedloop_follows_the_checkpoints_speed_calibration_unless_given_one(t
     assert speed == pytest.approx(v_curve, abs=0.5) and config["speed_scale"] == 1.0
 
 
+def test_closedloop_steers_by_the_checkpoints_steering_law_unless_given_one(tmp_path):
+    from evaluation.closedloop import TrajectoryPilot
+    from simulator.vehicle import VehicleConfig
+
+    cp = np.stack([np.arange(8) * 3.0, np.zeros(8)], axis=1)
+    md = default_metadata("bezier_no3d", hidden_size=16, extra={"output_scale": SCALE}).model_copy(
+        update={"steering": "curvature"}
+    )
+    ckpt = tmp_path / "curvature.pt"
+    save_checkpoint(ckpt, constant_model(md, cp))
+    base = dict(checkpoint=ckpt, max_seconds=0.5, out=tmp_path / "cl", progress=False)
+    assert evaluate_closedloop(ClosedLoopConfig(**base))["config"]["steering"] == "curvature"
+    assert evaluate_closedloop(ClosedLoopConfig(**base, steering="pursuit"))["config"]["steering"] == "pursuit"
+    assert TrajectoryPilot(md, VehicleConfig(), ClosedLoopConfig(**base)).params.steering == "curvature"
+    plain = md.model_copy(update={"steering": None})
+    assert TrajectoryPilot(plain, VehicleConfig(), ClosedLoopConfig(**base)).params.steering == "pursuit"
+
+
 def test_closedloop_drives_in_the_look_it_is_given(tmp_path):
     """A model that reads the pixels drives otherwise in another look, and the same look twice alike."""
     torch.manual_seed(0)

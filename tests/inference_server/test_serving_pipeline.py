@@ -116,6 +116,20 @@ def test_predictions_carry_a_calibrated_checkpoints_speed_scale_and_nothing_othe
     assert Prediction.from_bytes(sent[0]).speed_scale == (None if scale == 1.0 else scale)
 
 
+@pytest.mark.parametrize("steering", [None, "curvature"])
+def test_predictions_carry_the_checkpoints_steering_law_and_nothing_otherwise(steering):
+    pipe = Pipeline(
+        Engine(small_model("bezier_no3d", steering=steering), "cpu", "eager", 1), settings(), ServerMetrics()
+    )
+    assert pipe.meta.steering == steering
+    sent: list[bytes] = []
+    for i in range(pipe.engine.context):
+        pipe.step([Arrival("a", frame_bytes("a", i)[0], 0)], lambda car, p: sent.append(p.to_bytes()))
+    assert len(sent) == 1
+    assert (b"steering" in sent[0]) == (steering is not None)
+    assert Prediction.from_bytes(sent[0]).steering == steering
+
+
 def test_settings_precedence_defaults_file_env_flags(tmp_path, monkeypatch):
     cfg = tmp_path / "server.toml"
     cfg.write_text(

@@ -30,6 +30,16 @@ def test_prediction_carries_the_checkpoints_speed_scale_and_older_messages_have_
         Prediction(**base, model_id="m", speed_scale=0.0)
 
 
+def test_prediction_carries_the_checkpoints_steering_law_and_older_messages_have_none():
+    base = {"frame_id": 0, "capture_time_ns": 0, "control_points": [(0, 0), (1, 0)], "order": 1, "horizon_s": 1}
+    p = Prediction(**base, model_id="m", steering="curvature")
+    assert Prediction.from_bytes(p.to_bytes()).steering == "curvature"
+    plain = Prediction(**base, model_id="m").to_bytes()  # the bytes of a server before the field
+    assert b"steering" not in plain and Prediction.from_bytes(plain).steering is None
+    with pytest.raises(ValidationError, match="steering"):
+        Prediction(**base, model_id="m", steering="stanley")
+
+
 def test_prediction_rejects_wrong_point_count_and_nan():
     with pytest.raises(ValidationError, match="control points"):
         Prediction(frame_id=0, capture_time_ns=0, control_points=[(0, 0), (1, 1)], order=3, horizon_s=1, model_id="m")

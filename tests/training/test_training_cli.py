@@ -46,12 +46,14 @@ def test_pipeline_smoke(tmp_path):
     assert (ev / "paths.png").is_file() and (ev / "report.md").is_file()
     assert read_metadata(tr / "best.pt").speed_scale == 1.0  # trained: uncalibrated
     r = run("export", str(tr / "best.pt"), "--out", str(ex), "--format", "onnx", "torchscript", "--half",
-            "--speed-scale", "1.06")  # fmt: skip
+            "--speed-scale", "1.06", "--steering", "curvature")  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert (ex / "best.onnx").is_file() and (ex / "best.ts").is_file() and (ex / "best.half.pt").is_file()
     onnx_meta = json.loads((ex / "best.onnx.json").read_text())
     assert onnx_meta["architecture"] == "bezier" and onnx_meta["speed_scale"] == 1.06
     assert read_metadata(ex / "best.half.pt").speed_scale == json.loads(r.stdout)["speed_scale"] == 1.06
+    assert onnx_meta["steering"] == read_metadata(ex / "best.half.pt").steering == "curvature"
+    assert json.loads(r.stdout)["steering"] == "curvature"
 
 
 @pytest.mark.parametrize(
