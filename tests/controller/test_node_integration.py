@@ -477,7 +477,7 @@ def test_the_checkpoints_speed_scale_reaches_the_speed_law_unless_the_controller
     assert all(c.brake > 0 and c.throttle == 0 for c in _pedals_after(loop, time.monotonic_ns()))
     own.send_signal(signal.SIGTERM)
     out, _ = own.communicate(timeout=10)
-    assert "× 1, gamma" in out
+    assert "× 1, the model's steering" in out
 
 
 @pytest.mark.timeout(90)
