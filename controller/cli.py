@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 
 def register(subparsers) -> None:
     from protocol.argtypes import nonneg_float, positive_float, positive_int
+    from protocol.messages import STEERING_LAWS
     from protocol.zenoh_config import add_zenoh_arguments
 
     p = subparsers.add_parser(
@@ -72,9 +73,9 @@ def register(subparsers) -> None:
         "(default 0: from the car, the paper's)",
     )  # fmt: skip
     p.add_argument(
-        "--steering", choices=["pursuit", "curvature"],
-        help="pursuit: the arc through the lookahead point (default, the paper's); curvature: steer for the "
-        "curve's own curvature --curvature-preview seconds ahead",
+        "--steering", choices=STEERING_LAWS,
+        help="pursuit: the arc through the lookahead point (the paper's); curvature: steer for the curve's own "
+        "curvature --curvature-preview seconds ahead (default: the checkpoint's, pursuit if it names none)",
     )  # fmt: skip
     p.add_argument(
         "--curvature-preview", type=float, dest="curvature_preview_s",

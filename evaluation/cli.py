@@ -170,8 +170,9 @@ def register(subparsers) -> None:
 
 
 def add_controller_arguments(p) -> None:
-    """The steering flags every command that drives through the controller takes (default: the controller's)."""
+    """The steering flags every command that drives through the controller takes."""
     from protocol.argtypes import nonneg_float
+    from protocol.messages import STEERING_LAWS
 
     p.add_argument(
         "--pursuit-origin", type=nonneg_float, default=None,
@@ -179,9 +180,10 @@ def add_controller_arguments(p) -> None:
         "the paper's; default the controller's)",
     )  # fmt: skip
     p.add_argument(
-        "--steering", choices=["pursuit", "curvature"], default=None,
-        help="pursuit: the arc through the lookahead point (the paper's, default); curvature: steer for the "
-        "curve's own curvature --curvature-preview seconds ahead (docs/controller.md)",
+        "--steering", choices=STEERING_LAWS, default=None,
+        help="pursuit: the arc through the lookahead point (the paper's); curvature: steer for the curve's own "
+        "curvature --curvature-preview seconds ahead (docs/controller.md; default: the checkpoint's, pursuit if "
+        "it names none)",
     )  # fmt: skip
     p.add_argument(
         "--curvature-preview", type=nonneg_float, default=None,

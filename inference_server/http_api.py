@@ -25,6 +25,7 @@ from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from inference_server.window import MEDIA_TYPE, InputError, array_window, decode_image_bytes, decode_window, fit_shape
+from protocol.messages import Steering
 
 log = logging.getLogger("deepracing.server")
 
@@ -47,7 +48,7 @@ class PredictResponse(BaseModel):
     model_id: str
     model_version: str
     speed_scale: float = Field(default=1.0, description="the checkpoint's speed calibration for the controller")
-    steering: Literal["pursuit", "curvature"] = Field(
+    steering: Steering = Field(
         default="pursuit", description="the controller's steering law the checkpoint was trained through"
     )
     output: Literal["controls", "waypoints", "bezier"]
@@ -74,7 +75,7 @@ class ModelInfo(BaseModel):
     bezier_order: int | None
     horizon_s: float
     speed_scale: float
-    steering: Literal["pursuit", "curvature"]
+    steering: Steering
     device: str
     accel: str
     checkpoint: str | None

@@ -6,13 +6,14 @@ Every message derived from a frame carries that frame's id and capture time (the
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 # The controller's steering laws (docs/controller.md, step 4): a checkpoint may name the one it was
 # trained through, and the server sends that name with every prediction.
 Steering = Literal["pursuit", "curvature"]
+STEERING_LAWS: tuple[str, ...] = get_args(Steering)  # the names, for command-line choices
 
 SCHEMA_VERSION = 1
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from evaluation.cli import add_controller_arguments, controller_knobs
 from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int, size_arg, unit_float
 from protocol.errors import UsageError
+from protocol.messages import STEERING_LAWS
 from simulator.cli import TRACK_HELP
 
 MODELS = ("pilotnet", "cnn_lstm", "waypoint", "waypoint_no3d", "bezier", "bezier_no3d", "bezier_stream3d")
@@ -193,7 +194,7 @@ def register(subparsers) -> None:
         "curve's speed by K unless told otherwise (default: keep the checkpoint's, 1.0 if it has none)",
     )  # fmt: skip
     p.add_argument(
-        "--steering", choices=["pursuit", "curvature"], default=None,
+        "--steering", choices=STEERING_LAWS, default=None,
         help="name the controller's steering law this model was trained through in every file written: the "
         "controller uses it unless told otherwise (default: keep the checkpoint's, pursuit if it names none)",
     )  # fmt: skip
