@@ -4,7 +4,8 @@ Closed loop says where a model leaves the track, not why: by then its own errors
 where no label was ever made. Here the expert drives, so every state is one the labels cover, and at
 every frame the model's prediction is set against what the expert drives from there (the DAgger
 label, ``training.dagger.expert_label``). Where the error jumps along the lap is where the model
-misreads the view. Writes report.json (per-frame rows, a summary) and a plot against lap distance.
+misreads the view. Writes report.json (per-frame rows, a summary), a plot against lap distance, and
+the view where the model was most wrong with both paths drawn on it (worst.png).
 """
 
 from __future__ import annotations
@@ -56,13 +57,18 @@ def _drive(model, cfg: StretchConfig, track, to_m: float, bar=None) -> list[dict
     begin = st.total_distance + (cfg.from_m - start) % track.length
     end = begin + (to_m - cfg.from_m)
     rows: list[dict] = []
+    worst: dict = {"fde_m": -1.0}
     limit = round((end - st.total_distance) / 5.0 * frame_rate) + round(60 * frame_rate)  # ≥ 5 m/s, +1 min
     for _ in range(limit):
-        window.add(sim.render(md.image_width, md.image_height))
+        frame = sim.render(md.image_width, md.image_height)
+        window.add(frame)
         if st.total_distance >= begin:
             out = window.predict()
             label = expert_label(sim, labeller, md.horizon_s, md.num_waypoints)
             e = trajectory_errors(model, out[None], label["positions"][None], label["velocities"][None])
+            if cfg.plots and e["fde"][0] > worst["fde_m"]:
+                worst = {"fde_m": float(e["fde"][0]), "lap_distance_m": float(st.lap_distance), "frame": frame}
+                worst["view"] = _view_with_paths(sim, frame.shape, e["true_path"][0], e["pred_path"][0])
             rows.append({
                 "lap_distance_m": float(st.lap_distance), "speed_mps": float(st.speed),
                 "ade_m": float(e["ade"][0]), "fde_m": float(e["fde"][0]),
@@ -74,7 +80,43 @@ def _drive(model, cfg: StretchConfig, track, to_m: float, bar=None) -> list[dict
         if st.total_distance >= end:
             break
         st = sim.step(*driver.control(st))
-    return rows
+    return rows, worst
+
+
+VIEW_SCALE = 3  # the worst frame's picture: the model's input size × this
+EXPERT_BGR, MODEL_BGR = (60, 200, 60), (0, 140, 255)
+
+
+def _view_with_paths(sim, input_shape: tuple, expert: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """The driver's view at VIEW_SCALE × the model's input, the expert's and the model's paths drawn on
+    the ground (BGR, for cv2)."""
+    import cv2
+
+    h, w = input_shape[0] * VIEW_SCALE, input_shape[1] * VIEW_SCALE
+    view = np.ascontiguousarray(sim.render(w, h)[..., ::-1])
+    for path, colour in ((expert, EXPERT_BGR), (predicted, MODEL_BGR)):
+        uv, visible = sim.project_ground(path, w, h)
+        pts = np.round(uv[visible] * 16).astype(np.int32)  # 4 fractional bits: sub-pixel lines
+        cv2.polylines(view, [pts], False, colour, 2, cv2.LINE_AA, shift=4)
+    return view
+
+
+def _worst_picture(out: Path, worst: dict) -> str:
+    """What the model saw where it was most wrong (its own input, enlarged), over the same view with
+    the expert's path (green) and its prediction (orange): so a reader sees what misled it."""
+    import cv2
+
+    view = worst["view"]
+    seen = cv2.resize(worst["frame"][..., ::-1], (view.shape[1], view.shape[0]), interpolation=cv2.INTER_NEAREST)
+    img = np.concatenate([seen, view], axis=0)
+    caption = f"{worst['lap_distance_m']:.0f} m: the model's input (top); end point {worst['fde_m']:.1f} m off"
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(img, caption, (6, 18), font, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    y = view.shape[0] + 18
+    cv2.putText(img, "expert", (6, y), font, 0.5, EXPERT_BGR, 1, cv2.LINE_AA)
+    cv2.putText(img, "model", (66, y), font, 0.5, MODEL_BGR, 1, cv2.LINE_AA)
+    cv2.imwrite(str(out / "worst.png"), img)
+    return "worst.png"
 
 
 def _plot(out: Path, rows: list[dict], title: str) -> str:
@@ -125,7 +167,7 @@ def evaluate_stretch(cfg: StretchConfig) -> dict:
         from tqdm import tqdm
 
         bar = tqdm(desc="stretch", unit="frame")
-    rows = _drive(model, cfg, track, to_m, bar)
+    rows, worst_view = _drive(model, cfg, track, to_m, bar)
     if bar is not None:
         bar.close()
     if not rows:
@@ -144,9 +186,10 @@ def evaluate_stretch(cfg: StretchConfig) -> dict:
         "worst_at_m": worst["lap_distance_m"],
     }
     cfg.out.mkdir(parents=True, exist_ok=True)
-    plots = (
-        [_plot(cfg.out, rows, f"{summary['model']} on {track.name}: open loop along the expert")] if cfg.plots else []
-    )
+    plots = []
+    if cfg.plots:
+        plots = [_plot(cfg.out, rows, f"{summary['model']} on {track.name}: open loop along the expert")]
+        plots.append(_worst_picture(cfg.out, worst_view))
     report = {"summary": summary, "rows": rows, "plots": plots, "config": json.loads(cfg.model_dump_json())}
     (cfg.out / "report.json").write_text(json.dumps(report, indent=2))
     return report

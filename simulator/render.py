@@ -289,6 +289,16 @@ class Renderer:
         th = math.radians(self.cam.pitch_deg)
         self.cos_t, self.sin_t = math.cos(th), math.sin(th)
 
+    def project_ground(self, state: SimState, ego_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (u, v) of ground points in the car's ego frame (x forward, y left, origin the car: the
+        frame of the labels and the predictions), and which of them lie beyond the near plane. Lets a
+        path be drawn on the view it was predicted from."""
+        self._camera(state)
+        p = np.asarray(ego_points, dtype=float).reshape(-1, 2)
+        fw = p[:, 0] - self.cam.forward_m  # the eye sits forward_m ahead of the car's reference point
+        uv, _ = self._uv(fw, -p[:, 1], 0.0)
+        return uv / _SCALE, fw > _NEAR
+
     def _uv(self, fw: np.ndarray, rt: np.ndarray, y: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Camera-frame ground coordinates (forward, right) at height ``y`` → (pixels × 2^shift, depth)."""
         up = np.asarray(y, dtype=float) - self.cam.height_m

@@ -215,6 +215,14 @@ class Simulator:
 
     def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
         """The driver's view as RGB uint8 (height, width, 3); default size from the camera config."""
+        return self._renderer(width, height).render(self._state)
+
+    def project_ground(self, ego_points: np.ndarray, width: int | None = None, height: int | None = None):
+        """Where ground points in the car's ego frame fall in :meth:`render`'s image of that size:
+        ``(uv (N, 2) pixels, visible (N,))`` (see ``Renderer.project_ground``)."""
+        return self._renderer(width, height).project_ground(self._state, ego_points)
+
+    def _renderer(self, width: int | None, height: int | None) -> Renderer:
         w = width or self.config.camera.width
         h = height or self.config.camera.height
         r = self._renderers.get((w, h))
@@ -222,7 +230,7 @@ class Simulator:
             cam = self.config.camera.model_copy(update={"width": w, "height": h})
             r = Renderer(self.track, cam, self.config.look, seed=self.seed)
             self._renderers[(w, h)] = r
-        return r.render(self._state)
+        return r
 
     def telemetry_datagrams(self, packet_format: int = 2019) -> list[bytes]:
         """The game's UDP packets for the current frame (motion, lap data, car telemetry, session)."""

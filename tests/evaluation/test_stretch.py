@@ -6,10 +6,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
-from evaluation.stretch import StretchConfig, evaluate_stretch
+from evaluation.stretch import EXPERT_BGR, MODEL_BGR, VIEW_SCALE, StretchConfig, evaluate_stretch
 from inference_server.models.base import save_checkpoint
 from inference_server.models.registry import default_metadata
 from tests.evaluation.test_evaluation import SCALE, constant_model
@@ -41,6 +42,14 @@ def test_a_constant_curve_against_the_expert_on_the_start_straight(tmp_path):
     assert s["worst_fde_m"] == max(r["fde_m"] for r in rows)
     assert json.loads((tmp_path / "st" / "report.json").read_text())["summary"] == s
     assert (tmp_path / "st" / "stretch.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert report["plots"] == ["stretch.png", "worst.png"]
+    worst = cv2.imread(str(tmp_path / "st" / "worst.png"))
+    h, w = md.image_height * VIEW_SCALE, md.image_width * VIEW_SCALE
+    assert worst.shape == (2 * h, w, 3)  # the model's input, enlarged, over the view with the paths
+    view = worst[h + 30 :].astype(int)  # below the legend
+    for colour in (MODEL_BGR, EXPERT_BGR):  # both paths are drawn, straight ahead: near the middle column
+        cols = np.nonzero((np.abs(view - colour).sum(-1) < 40).any(0))[0]
+        assert len(cols) and abs(np.median(cols) - w / 2) < w / 10
 
 
 def test_the_shipped_model_reads_its_own_hairpin(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -58,6 +59,36 @@ def test_right_limit_is_drawn_on_the_right():
     assert len(white) and white.min() > 320 and white.min() < 420  # the right line, ≈ 2 m right at 10 m
     left = row[:300]
     assert np.all(np.abs(left[:, 0] - left[:, 1]) < 15)  # grey asphalt all the way on the left
+
+
+@pytest.mark.parametrize("ahead_m", [15.0, 25.0, 40.0])
+def test_ground_points_in_the_ego_frame_project_where_the_renderer_draws_them(sim, ahead_m):
+    """The ego frame of the labels (x forward, y left, origin the car) meets the image where the renderer
+    draws that ground: the track's limits ``ahead_m`` on land on the white limit lines, its centre on
+    asphalt, in the order left, centre, right. A path drawn with it shows what the model was looking at."""
+    st, tr = sim.state, sim.track
+    f = st.forward[[0, 2]]
+    axes = np.stack([f, [f[1], -f[0]]], 1)  # world (x, z) → ego (forward, left), as training.dagger's labels
+    i = tr.centre.index(st.lap_distance + ahead_m)
+    ego = (np.stack([tr.left_limit[i], tr.centre.xy[i], tr.right_limit[i]]) - st.xz) @ axes
+    uv, visible = sim.project_ground(ego, 640, 360)
+    img = sim.render(640, 360)
+    assert visible.all()
+    assert uv[0, 0] < uv[1, 0] < uv[2, 0]
+    left, centre, right = (img[round(v), round(u)].astype(int) for u, v in uv)
+    assert left.min() > 200 and right.min() > 200  # the white lines
+    assert centre.max() < 110 and np.ptp(centre) < 15  # grey asphalt
+
+
+def test_the_projection_is_a_pinhole_over_the_ground(sim):
+    """Straight ahead is the middle column, farther rises toward the horizon, left is left, and what is
+    behind the eye is not visible."""
+    uv, visible = sim.project_ground(np.array([[10.0, 0.0], [40.0, 0.0], [40.0, 5.0], [-5.0, 0.0]]), 640, 360)
+    assert uv[0, 0] == pytest.approx(320.0) and uv[1, 0] == pytest.approx(320.0)
+    horizon = 180 + 320 / math.tan(math.radians(40)) * math.tan(math.radians(-2))  # 80° wide, 2° down
+    assert horizon < uv[1, 1] < uv[0, 1]  # nearer is lower
+    assert uv[2, 0] < 320.0
+    assert visible.tolist() == [True, True, True, False]
 
 
 def test_look_variation_is_seeded():
