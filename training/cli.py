@@ -198,6 +198,10 @@ def register(subparsers) -> None:
         help="name the controller's steering law this model was trained through in every file written: the "
         "controller uses it unless told otherwise (default: keep the checkpoint's, pursuit if it names none)",
     )  # fmt: skip
+    p.add_argument(
+        "--model-id", default=None, metavar="ID",
+        help="rename the model in every file written (what the server reports; default: keep the checkpoint's)",
+    )  # fmt: skip
     p.set_defaults(func=_export)
 
 
@@ -293,7 +297,13 @@ def _export(args) -> int:
 
     out = args.out or args.checkpoint.parent
     result = export(
-        args.checkpoint, out, list(args.format), half=args.half, speed_scale=args.speed_scale, steering=args.steering
+        args.checkpoint,
+        out,
+        list(args.format),
+        half=args.half,
+        speed_scale=args.speed_scale,
+        steering=args.steering,
+        model_id=args.model_id,
     )
     print(json.dumps(result, indent=2))
     return 0

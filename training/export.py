@@ -9,9 +9,12 @@ compact copy of the checkpoint with float16 weights (load_checkpoint upcasts the
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from protocol.errors import UsageError
+
+MODEL_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")  # printed in logs and sent in every prediction
 
 
 def example_input(metadata, batch: int = 1):
@@ -100,10 +103,12 @@ def export(
     half: bool = False,
     speed_scale: float | None = None,
     steering: str | None = None,
+    model_id: str | None = None,
 ) -> dict:
     """``speed_scale`` sets the checkpoint's speed calibration (``ModelMetadata.speed_scale``) and ``steering``
     the steering law it was trained through (``ModelMetadata.steering``) in every file written, so the
-    controller that follows this model's curves gets them with each prediction."""
+    controller that follows this model's curves gets them with each prediction. ``model_id`` renames the
+    model (what the server reports) so that two checkpoints of one architecture tell themselves apart."""
     from inference_server.models.base import MAX_SPEED_SCALE
     from inference_server.models.registry import load_checkpoint
 
@@ -111,6 +116,8 @@ def export(
         raise UsageError(f"checkpoint {checkpoint} does not exist")
     if speed_scale is not None and not 0 < speed_scale <= MAX_SPEED_SCALE:
         raise UsageError(f"--speed-scale {speed_scale:g}: need 0 < K ≤ {MAX_SPEED_SCALE:g}")
+    if model_id is not None and not MODEL_ID.fullmatch(model_id):
+        raise UsageError(f"--model-id {model_id!r}: use letters, digits and . _ - (at most 64)")
     model = load_checkpoint(checkpoint)  # CheckpointError (a UsageError) names a foreign file
     if speed_scale is not None:
         model.metadata = model.metadata.model_copy(update={"speed_scale": speed_scale})
@@ -118,12 +125,15 @@ def export(
         if model.metadata.output == "controls":
             raise UsageError(f"--steering {steering}: {checkpoint} is an end-to-end model; no controller steers for it")
         model.metadata = model.metadata.model_validate({**model.metadata.model_dump(), "steering": steering})
+    if model_id is not None:
+        model.metadata = model.metadata.model_copy(update={"model_id": model_id})
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = checkpoint.stem
     result: dict = {
         "checkpoint": str(checkpoint),
         "speed_scale": model.metadata.speed_scale,
         "steering": model.metadata.steering or "pursuit",
+        "model_id": model.metadata.model_id,
         "files": {},
         "max_abs_error": {},
     }

@@ -46,7 +46,7 @@ def test_pipeline_smoke(tmp_path):
     assert (ev / "paths.png").is_file() and (ev / "report.md").is_file()
     assert read_metadata(tr / "best.pt").speed_scale == 1.0  # trained: uncalibrated
     r = run("export", str(tr / "best.pt"), "--out", str(ex), "--format", "onnx", "torchscript", "--half",
-            "--speed-scale", "1.06", "--steering", "curvature")  # fmt: skip
+            "--speed-scale", "1.06", "--steering", "curvature", "--model-id", "ring-general")  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert (ex / "best.onnx").is_file() and (ex / "best.ts").is_file() and (ex / "best.half.pt").is_file()
     onnx_meta = json.loads((ex / "best.onnx.json").read_text())
@@ -54,6 +54,8 @@ def test_pipeline_smoke(tmp_path):
     assert read_metadata(ex / "best.half.pt").speed_scale == json.loads(r.stdout)["speed_scale"] == 1.06
     assert onnx_meta["steering"] == read_metadata(ex / "best.half.pt").steering == "curvature"
     assert json.loads(r.stdout)["steering"] == "curvature"
+    assert onnx_meta["model_id"] == read_metadata(ex / "best.half.pt").model_id == "ring-general"
+    assert json.loads(r.stdout)["model_id"] == "ring-general"
 
 
 @pytest.mark.parametrize(
@@ -64,6 +66,7 @@ def test_pipeline_smoke(tmp_path):
         (("evaluate-openloop", "/nonexistent/m.pt", "--data", "/nonexistent"), "does not exist"),
         (("export", "/nonexistent/m.pt"), "does not exist"),
         (("export", "pyproject.toml", "--speed-scale", "3"), "--speed-scale 3: need 0 < K ≤ 2"),
+        (("export", "pyproject.toml", "--model-id", "a b"), "--model-id 'a b': use letters, digits"),
         (("collect", "--size", "200by66"), "WIDTHxHEIGHT"),
     ],
 )
