@@ -36,7 +36,8 @@ class StretchConfig(BaseModel):
     progress: bool = True
 
 
-def _drive(model, cfg: StretchConfig, track, to_m: float, bar=None) -> list[dict]:
+def _drive(model, cfg: StretchConfig, track, to_m: float, bar=None) -> tuple[list[dict], dict]:
+    """The rows, and the frame where the end point was furthest off (its picture only with ``cfg.plots``)."""
     from evaluation.closedloop import FeatureWindow
     from evaluation.openloop import trajectory_errors
     from simulator.expert import ExpertDriver

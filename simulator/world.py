@@ -217,7 +217,9 @@ class Simulator:
         """The driver's view as RGB uint8 (height, width, 3); default size from the camera config."""
         return self._renderer(width, height).render(self._state)
 
-    def project_ground(self, ego_points: np.ndarray, width: int | None = None, height: int | None = None):
+    def project_ground(
+        self, ego_points: np.ndarray, width: int | None = None, height: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Where ground points in the car's ego frame fall in :meth:`render`'s image of that size:
         ``(uv (N, 2) pixels, visible (N,))`` (see ``Renderer.project_ground``)."""
         return self._renderer(width, height).project_ground(self._state, ego_points)
