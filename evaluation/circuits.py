@@ -32,8 +32,11 @@ DEFAULT_TRACKS = ("builtin", "procedural:2001", "procedural:2002", "procedural:2
 # The settings a kept report must match to stand for this run (the rest only change how fast it runs).
 _SAME = (
     "checkpoint", "track", "laps", "runs", "max_seconds", "seed", "looks", "speed_scale", "pursuit_origin_s", "pilot",
-    "expert_margin_m", "steering", "curvature_preview_s",
+    "expert_margin_m", "steering", "curvature_preview_s", "supersample",
 )  # fmt: skip
+
+# settings newer than some kept reports, and the value those reports were made with
+_BEFORE = {"supersample": 1}
 
 
 class CircuitsConfig(BaseModel):
@@ -46,6 +49,7 @@ class CircuitsConfig(BaseModel):
     max_seconds: float = Field(default=200.0, gt=0)
     seed: int = 0
     looks: Literal["plain", "varied"] = "plain"
+    supersample: int | None = Field(default=None, ge=1, le=4, description="default: the checkpoint's (1 if none)")
     speed_scale: float | None = Field(default=None, gt=0, description="default: the checkpoint's calibration")
     pursuit_origin_s: float = Field(default=DEFAULT_PURSUIT_ORIGIN_S, ge=0, le=0.5, description="the controller's")
     steering: Steering | None = Field(default=None, description="default: the checkpoint's (pursuit if none)")
@@ -82,6 +86,7 @@ def _command(cfg: CircuitsConfig, track: str, out: Path) -> list[str]:
         "--laps", str(cfg.laps), "--runs", str(cfg.runs), "--max-seconds", repr(cfg.max_seconds),
         "--seed", str(cfg.seed), "--looks", cfg.looks, "--speed-scale", repr(cfg.speed_scale),
         "--pursuit-origin", repr(cfg.pursuit_origin_s), *(("--steering", cfg.steering) if cfg.steering else ()),
+        *(("--supersample", str(cfg.supersample)) if cfg.supersample else ()),
         "--curvature-preview", repr(cfg.curvature_preview_s),
         "--threads", str(cfg.threads), "--pilot", cfg.pilot, "--expert-margin", repr(cfg.expert_margin_m),
         "--no-progress", "--out", str(out),
@@ -99,7 +104,7 @@ def _kept(cfg: CircuitsConfig, track: str, out: Path) -> dict | None:
     except (OSError, ValueError, KeyError, TypeError):
         return None
     want = {**cfg.model_dump(mode="json", include=set(_SAME)), "track": track}
-    return None if any(made.get(k) != v for k, v in want.items()) else report
+    return None if any(made.get(k, _BEFORE.get(k)) != v for k, v in want.items()) else report
 
 
 def circuit_row(track: str, name: str, lap_length_m: float, laps: int, report: dict) -> dict:
@@ -148,6 +153,7 @@ def _drive(cfg: CircuitsConfig, track: str, name: str, lap_length_m: float) -> d
 
 
 def evaluate_circuits(cfg: CircuitsConfig) -> dict:
+    from evaluation.closedloop import checkpoint_supersample
     from inference_server.models.registry import load_checkpoint
     from simulator.track import load_track
 
@@ -160,6 +166,8 @@ def evaluate_circuits(cfg: CircuitsConfig) -> dict:
         cfg = cfg.model_copy(update={"speed_scale": model.metadata.speed_scale})
     if cfg.steering is None:  # the checkpoint's steering law, likewise
         cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
+    if cfg.supersample is None:  # and its render
+        cfg = cfg.model_copy(update={"supersample": checkpoint_supersample(model.metadata)})
     if len(set(cfg.tracks)) != len(cfg.tracks):
         raise UsageError(f"--tracks names a circuit twice: {' '.join(cfg.tracks)}")
     tracks = [load_track(t) for t in cfg.tracks]  # every bad name is reported before anything drives

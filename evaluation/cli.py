@@ -81,6 +81,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--look-seed", type=int, default=None, help="seed of the varied look (default: each run's simulator seed)"
     )
+    add_supersample_argument(p)
     p.add_argument(
         "--threads", type=nonneg_int, default=1, help="torch threads (1: a batch-1 model gains little from more, and a "
         "busy machine makes multi-threaded ops stall)"
@@ -110,6 +111,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated sessions (default 0)")
     p.add_argument("--looks", choices=["plain", "varied"], default="plain", help="the renderer's look (default plain)")
+    add_supersample_argument(p)
     p.add_argument(
         "--speed-scale", type=positive_float, default=None,
         help="scale of the predicted curve's speed (default the checkpoint's calibration)",
@@ -149,6 +151,7 @@ def register(subparsers) -> None:
         help="the expert drives this far before the stretch (m; default 200)",
     )
     p.add_argument("--looks", choices=["plain", "varied"], default="plain", help="the renderer's look (default plain)")
+    add_supersample_argument(p)
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated session (default 0)")
     p.add_argument("--threads", type=nonneg_int, default=1, help="torch threads (default 1)")
     p.add_argument(
@@ -188,6 +191,18 @@ def add_controller_arguments(p) -> None:
     p.add_argument(
         "--curvature-preview", type=nonneg_float, default=None,
         help="with --steering curvature: where the curvature is read, s after the car's place (default 0.15)",
+    )  # fmt: skip
+
+
+def add_supersample_argument(p, default: str = "the checkpoint's, 1 if it names none") -> None:
+    """``--supersample K``: the renderer draws K× larger and area-downscales, as a capture agent shrinks the game's
+    frame (a far line thinner than a pixel blends into it instead of filling it)."""
+    from protocol.argtypes import supersample_factor
+
+    p.add_argument(
+        "--supersample", type=supersample_factor, default=None, metavar="K",
+        help=f"render K× larger and area-downscale to the model's size, as a capture agent shrinks the game's "
+        f"frame (1-4; default {default})",
     )  # fmt: skip
 
 
@@ -248,7 +263,8 @@ def _closedloop(args) -> int:
         **knobs, **controller_knobs(args), checkpoint=args.checkpoint, track=args.track, laps=args.laps, max_seconds=args.max_seconds, runs=args.runs,
         frame_rate=args.frame_rate, out=args.out, seed=args.seed,
         min_lookahead_m=args.min_lookahead, speed_law=args.speed_law,
-        threads=args.threads, looks=args.looks, look_seed=args.look_seed, until_failure=args.until_failure,
+        threads=args.threads, looks=args.looks, look_seed=args.look_seed, supersample=args.supersample,
+        until_failure=args.until_failure,
         pilot=args.pilot, expert_margin_m=args.expert_margin, progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_closedloop(cfg)
@@ -261,7 +277,8 @@ def _circuits(args) -> int:
 
     cfg = CircuitsConfig(
         checkpoint=args.checkpoint, tracks=args.tracks, laps=args.laps, runs=args.runs, max_seconds=args.max_seconds,
-        seed=args.seed, looks=args.looks, speed_scale=args.speed_scale, threads=args.threads, jobs=args.jobs,
+        seed=args.seed, looks=args.looks, supersample=args.supersample, speed_scale=args.speed_scale,
+        threads=args.threads, jobs=args.jobs,
         pilot=args.pilot, expert_margin_m=args.expert_margin, out=args.out, plots=not args.no_plots,
         progress=not args.no_progress,
         **controller_knobs(args),
@@ -284,7 +301,8 @@ def _stretch(args) -> int:
 
     cfg = StretchConfig(
         checkpoint=args.checkpoint, track=args.track, from_m=args.from_m, to_m=args.to_m, lead_in_m=args.lead_in,
-        looks=args.looks, seed=args.seed, threads=args.threads, out=args.out, plots=not args.no_plots,
+        looks=args.looks, supersample=args.supersample, seed=args.seed, threads=args.threads, out=args.out,
+        plots=not args.no_plots,
         progress=not args.no_progress,
     )  # fmt: skip
     report = evaluate_stretch(cfg)

@@ -65,6 +65,9 @@ class ClosedLoopConfig(BaseModel):
     out: Path = Path("runs/eval-closedloop")
     seed: int = 0
     looks: Literal["plain", "varied"] = Field(default="plain", description="the renderer's look (simulator.looks)")
+    supersample: int | None = Field(
+        default=None, ge=1, le=4, description="render k× and area-downscale; default: the checkpoint's (1 if none)"
+    )
     look_seed: int | None = Field(default=None, description="seed of a varied look (default: the run's seed)")
     threads: int = Field(default=1, ge=0, description="torch intra-op threads (0 = torch's default)")
     pilot: Literal["model", "expert"] = Field(
@@ -74,6 +77,12 @@ class ClosedLoopConfig(BaseModel):
         default=1.0, ge=0, le=3.0, description="pilot expert: its racing line kept this far inside the limits"
     )
     progress: bool = True
+
+
+def checkpoint_supersample(metadata) -> int:
+    """How the checkpoint's training frames were rendered (``camera_supersample``: ``export --supersample``,
+    or carried from its data), 1 when it names none: a model is driven and corrected in the view it learnt."""
+    return int(metadata.extra.get("camera_supersample", 1))
 
 
 class TrajectoryPilot:
@@ -186,12 +195,14 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     from simulator.looks import session_look
     from simulator.metrics import ClosedLoopMetrics
     from simulator.track import load_track
-    from simulator.world import SimConfig, Simulator
+    from simulator.world import CameraConfig, SimConfig, Simulator
 
     md = model.metadata
     track = load_track(cfg.track)
     look = session_look(cfg.looks, cfg.seed + run if cfg.look_seed is None else cfg.look_seed)
-    sim = Simulator(SimConfig(track=cfg.track, frame_rate=cfg.sim_rate, look=look), seed=cfg.seed + run, track=track)
+    camera = CameraConfig(supersample=cfg.supersample or checkpoint_supersample(md))
+    sim_cfg = SimConfig(track=cfg.track, frame_rate=cfg.sim_rate, look=look, camera=camera)
+    sim = Simulator(sim_cfg, seed=cfg.seed + run, track=track)
     st = sim.reset()
     frame_rate = cfg.frame_rate or float(md.extra.get("frame_rate_hz", 30.0))
     k = max(1, round(cfg.sim_rate / frame_rate))
@@ -265,6 +276,8 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
         cfg = cfg.model_copy(update={"speed_scale": model.metadata.speed_scale})
     if cfg.steering is None:  # the checkpoint's steering law, recorded in the report by name
         cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
+    if cfg.supersample is None:  # the checkpoint's render, recorded in the report as a number
+        cfg = cfg.model_copy(update={"supersample": checkpoint_supersample(model.metadata)})
     bar = None
     if cfg.progress:
         from tqdm import tqdm

@@ -29,6 +29,7 @@ class StretchConfig(BaseModel):
     to_m: float | None = Field(default=None, gt=0, description="where it ends (m; default one lap on)")
     lead_in_m: float = Field(default=200.0, ge=0, description="the expert drives this far before the stretch")
     looks: Literal["plain", "varied"] = "plain"
+    supersample: int | None = Field(default=None, ge=1, le=4, description="default: the checkpoint's (1 if none)")
     seed: int = 0
     threads: int = Field(default=1, ge=0)
     out: Path = Path("runs/eval-stretch")
@@ -38,17 +39,19 @@ class StretchConfig(BaseModel):
 
 def _drive(model, cfg: StretchConfig, track, to_m: float, bar=None) -> tuple[list[dict], dict]:
     """The rows, and the frame where the end point was furthest off (its picture only with ``cfg.plots``)."""
-    from evaluation.closedloop import FeatureWindow
+    from evaluation.closedloop import FeatureWindow, checkpoint_supersample
     from evaluation.openloop import trajectory_errors
     from simulator.expert import ExpertDriver
     from simulator.looks import session_look
-    from simulator.world import SimConfig, Simulator
+    from simulator.world import CameraConfig, SimConfig, Simulator
     from training.dagger import expert_label
 
     md = model.metadata
     frame_rate = float(md.extra.get("frame_rate_hz", 60.0))
     look = session_look(cfg.looks, cfg.seed)
-    sim = Simulator(SimConfig(track=cfg.track, frame_rate=frame_rate, look=look), seed=cfg.seed, track=track)
+    camera = CameraConfig(supersample=cfg.supersample or checkpoint_supersample(md))
+    sim_cfg = SimConfig(track=cfg.track, frame_rate=frame_rate, look=look, camera=camera)
+    sim = Simulator(sim_cfg, seed=cfg.seed, track=track)
     driver = ExpertDriver(track, sim.config.vehicle)  # drives the car
     labeller = ExpertDriver(track, sim.config.vehicle)  # drives the forks that make the labels
     start = (cfg.from_m - cfg.lead_in_m) % track.length
@@ -147,6 +150,7 @@ def _plot(out: Path, rows: list[dict], title: str) -> str:
 def evaluate_stretch(cfg: StretchConfig) -> dict:
     import torch
 
+    from evaluation.closedloop import checkpoint_supersample
     from inference_server.models.registry import configuration_name, load_checkpoint
     from simulator.track import load_track
 
@@ -157,6 +161,8 @@ def evaluate_stretch(cfg: StretchConfig) -> dict:
     model = load_checkpoint(cfg.checkpoint).eval()
     if model.metadata.output == "controls":
         raise UsageError(f"{cfg.checkpoint} predicts controls, not a path: evaluate-stretch compares paths")
+    if cfg.supersample is None:  # the checkpoint's render, recorded in the report as a number
+        cfg = cfg.model_copy(update={"supersample": checkpoint_supersample(model.metadata)})
     track = load_track(cfg.track)
     if cfg.from_m >= track.length:
         raise UsageError(f"--from {cfg.from_m:g}: the lap of {track.name} is {track.length:.0f} m")

@@ -41,6 +41,7 @@ nonneg_float = _number(float, lambda v: v >= 0, "a number ≥ 0")
 unit_float = _number(float, lambda v: 0 <= v <= 1, "a number in [0, 1]")
 port = _number(int, lambda v: 0 <= v <= 65535, "a port number (0–65535)")
 real_float = _number(float, lambda v: True, "a number")
+supersample_factor = _number(int, lambda v: 1 <= v <= 4, "an integer from 1 to 4")
 
 
 def parse_size(text: str, max_pixels: int | None = None) -> tuple[int, int]:

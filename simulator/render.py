@@ -35,6 +35,14 @@ class CameraConfig(BaseModel):
     width: int = Field(1280, gt=0)
     height: int = Field(720, gt=0)
     view_distance_m: float = Field(400.0, gt=10)
+    supersample: int = Field(
+        1,
+        ge=1,
+        le=4,
+        description="render k× larger and area-downscale, as a capture agent shrinks the game's frame: a far "
+        "line thinner than a pixel blends into it (at 1 the polygon fill draws it a whole pixel wide, bolder than "
+        "a real capture shows it)",
+    )
 
 
 class LookConfig(BaseModel):

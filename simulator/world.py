@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import math
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -214,8 +215,15 @@ class Simulator:
     # ------------------------------------------------------------------ outputs
 
     def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
-        """The driver's view as RGB uint8 (height, width, 3); default size from the camera config."""
-        return self._renderer(width, height).render(self._state)
+        """The driver's view as RGB uint8 (height, width, 3); default size from the camera config,
+        rendered ``camera.supersample`` times larger and area-downscaled when that is above 1."""
+        k = self.config.camera.supersample
+        if k == 1:
+            return self._renderer(width, height).render(self._state)
+        w = width or self.config.camera.width
+        h = height or self.config.camera.height
+        big = self._renderer(w * k, h * k).render(self._state)
+        return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
 
     def project_ground(
         self, ego_points: np.ndarray, width: int | None = None, height: int | None = None

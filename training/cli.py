@@ -7,8 +7,16 @@ import shlex
 import sys
 from pathlib import Path
 
-from evaluation.cli import add_controller_arguments, controller_knobs
-from protocol.argtypes import nonneg_float, nonneg_int, positive_float, positive_int, size_arg, unit_float
+from evaluation.cli import add_controller_arguments, add_supersample_argument, controller_knobs
+from protocol.argtypes import (
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    size_arg,
+    supersample_factor,
+    unit_float,
+)
 from protocol.errors import UsageError
 from protocol.messages import STEERING_LAWS
 from simulator.cli import TRACK_HELP
@@ -45,6 +53,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/recordings"), help="directory for the .mcap sessions")
     _session_arguments(p, sessions=8, speed_min=0.8)
     p.add_argument("--frame-rate", type=positive_float, default=30.0, help="recorded frames per simulated second")
+    add_supersample_argument(p, default="1: the renderer's own pixels")
     p.add_argument("--size", type=size_arg, default=(200, 66), help="frame size WIDTHxHEIGHT (model size)")
     p.add_argument("--encoding", choices=("raw", "jpeg"), default="raw", help="how frames are stored (default raw RGB)")
     p.add_argument(
@@ -165,6 +174,7 @@ def register(subparsers) -> None:
         "default 0): room for the model's own path error",
     )
     add_controller_arguments(p)  # the pilot's controller: --pursuit-origin, --steering, --curvature-preview
+    add_supersample_argument(p, default="the pilot checkpoint's, 1 if it names none")
     p.add_argument(
         "--start-between",
         type=nonneg_float,
@@ -202,6 +212,11 @@ def register(subparsers) -> None:
         "--model-id", default=None, metavar="ID",
         help="rename the model in every file written (what the server reports; default: keep the checkpoint's)",
     )  # fmt: skip
+    p.add_argument(
+        "--supersample", type=supersample_factor, default=None, metavar="K",
+        help="name the render this model was trained on (collect/dagger --supersample K) in every file written: "
+        "evaluation and DAgger render that way unless told otherwise (default: keep the checkpoint's, 1 if none)",
+    )  # fmt: skip
     p.set_defaults(func=_export)
 
 
@@ -230,7 +245,8 @@ def _collect(args) -> int:
         out=args.out, track=args.track, sessions=args.sessions, seconds=args.seconds, frame_rate=args.frame_rate,
         width=args.size[0], height=args.size[1], encoding=args.encoding, seed=args.seed, max_offset_m=args.max_offset,
         speed_min=args.speed_min, speed_max=args.speed_max, perturb_every_s=args.perturb_every,
-        colour_jitter=args.colour_jitter, looks=args.looks, progress=not args.no_progress,
+        colour_jitter=args.colour_jitter, looks=args.looks, supersample=args.supersample or 1,
+        progress=not args.no_progress,
     )  # fmt: skip
     summary = collect(cfg)
     print(json.dumps(summary, indent=2))
@@ -277,8 +293,8 @@ def _dagger(args) -> int:
         checkpoint=args.checkpoint, out=args.out, track=args.track, sessions=args.sessions, seconds=args.seconds,
         seed=args.seed, speed_min=args.speed_min, speed_max=args.speed_max, expert_share=args.expert_share,
         takeover_m=args.takeover, val_sessions=args.val_sessions, colour_jitter=args.colour_jitter,
-        looks=args.looks, label_speed=args.label_speed, label_margin_m=args.label_margin,
-        **controller_knobs(args),
+        looks=args.looks, supersample=args.supersample, label_speed=args.label_speed,
+        label_margin_m=args.label_margin, **controller_knobs(args),
         start_m=tuple(args.start_between) if args.start_between else None, progress=not args.no_progress,
     )  # fmt: skip
     manifest = dagger(cfg)
@@ -304,6 +320,7 @@ def _export(args) -> int:
         speed_scale=args.speed_scale,
         steering=args.steering,
         model_id=args.model_id,
+        supersample=args.supersample,
     )
     print(json.dumps(result, indent=2))
     return 0

@@ -53,6 +53,7 @@ class CollectConfig(BaseModel):
     looks: Literal["plain", "varied"] = Field(
         default="plain", description="plain: today's look; varied: a look per session from its seed"
     )
+    supersample: int = Field(default=1, ge=1, le=4, description="render k× and area-downscale (CameraConfig)")
     latency_ms: tuple[float, float] = (0.2, 0.6)
     packet_format: int = 2019
     progress: bool = True
@@ -84,6 +85,7 @@ def camera_metadata(camera) -> dict[str, str]:
         "camera_hfov_deg": str(camera.fov_deg),
         "camera_pitch_deg": str(camera.pitch_deg),
         "camera_height_m": str(camera.height_m),
+        "camera_supersample": str(camera.supersample),
     }
 
 
@@ -104,7 +106,7 @@ def collect_session(cfg: CollectConfig, index: int, bar=None) -> dict:
     from simulator.expert import ExpertConfig, ExpertDriver, perturb
     from simulator.looks import look_metadata, session_look
     from simulator.track import load_track
-    from simulator.world import SimConfig, Simulator
+    from simulator.world import CameraConfig, SimConfig, Simulator
 
     var = session_variation(cfg, index)
     steps_per_frame = max(1, round(cfg.sim_rate / cfg.frame_rate))
@@ -113,7 +115,10 @@ def collect_session(cfg: CollectConfig, index: int, bar=None) -> dict:
         track = load_track(cfg.track)
     except (OSError, ValueError) as exc:
         raise UsageError(f"track {cfg.track!r}: {exc}") from None
-    sim = Simulator(SimConfig(track=cfg.track, frame_rate=cfg.sim_rate, look=look), seed=var["sim_seed"], track=track)
+    sim_cfg = SimConfig(
+        track=cfg.track, frame_rate=cfg.sim_rate, look=look, camera=CameraConfig(supersample=cfg.supersample)
+    )
+    sim = Simulator(sim_cfg, seed=var["sim_seed"], track=track)
     expert = ExpertDriver(
         track,
         sim.config.vehicle,

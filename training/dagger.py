@@ -55,6 +55,9 @@ class DaggerConfig(BaseModel):
         default="plain", description="plain: today's look; varied: a look per session from its seed"
     )
     val_sessions: int = Field(default=1, ge=0, description="sessions held out for validation")
+    supersample: int | None = Field(
+        default=None, ge=1, le=4, description="render k× and area-downscale; default: the pilot checkpoint's"
+    )
     gamma_s: float = DEFAULT_GAMMA_S
     min_lookahead_m: float = 6.0
     speed_scale: float | None = Field(default=None, gt=0, description="the pilot's; default: the checkpoint's")
@@ -150,19 +153,21 @@ def expert_label(
 
 def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     """One session of model driving with expert labels; returns its arrays and summary."""
-    from evaluation.closedloop import ClosedLoopConfig, FeatureWindow, TrajectoryPilot
+    from evaluation.closedloop import ClosedLoopConfig, FeatureWindow, TrajectoryPilot, checkpoint_supersample
     from simulator.expert import ExpertConfig, ExpertDriver
     from simulator.looks import look_metadata
     from simulator.looks import session_look as draw_look
     from simulator.track import load_track
-    from simulator.world import SimConfig, Simulator
+    from simulator.world import CameraConfig, SimConfig, Simulator
 
     md = model.metadata
     var = session_look(cfg, index)
     track = load_track(cfg.track)
     look = draw_look(cfg.looks, var["sim_seed"], brightness=var["brightness"], colour_jitter=var["colour_jitter"])
     frame_rate = float(md.extra.get("frame_rate_hz", 60.0))
-    sim = Simulator(SimConfig(track=cfg.track, frame_rate=frame_rate, look=look), seed=var["sim_seed"], track=track)
+    camera = CameraConfig(supersample=cfg.supersample or checkpoint_supersample(md))
+    sim_cfg = SimConfig(track=cfg.track, frame_rate=frame_rate, look=look, camera=camera)
+    sim = Simulator(sim_cfg, seed=var["sim_seed"], track=track)
     expert_cfg = ExpertConfig(speed_scale=var["speed_scale"], line_margin_m=cfg.label_margin_m)
     driver = ExpertDriver(track, sim.config.vehicle, expert_cfg)  # takes the wheel on takeovers
     labeller = ExpertDriver(track, sim.config.vehicle, expert_cfg)  # drives the forks
@@ -231,8 +236,11 @@ def dagger(cfg: DaggerConfig) -> dict:
 
     import torch
 
+    from evaluation.closedloop import checkpoint_supersample
     from inference_server.models.registry import load_checkpoint
     from protocol import bezier
+    from simulator.world import CameraConfig
+    from training.collect import camera_metadata
     from training.dataset import write_dataset
 
     if not cfg.checkpoint.exists():
@@ -246,6 +254,8 @@ def dagger(cfg: DaggerConfig) -> dict:
         raise UsageError("DAgger labels trajectories: give a waypoint or Bézier model, not an end-to-end one")
     if cfg.steering is None:  # the pilot's own steering law, recorded in the manifest by name
         cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
+    if cfg.supersample is None:  # the pilot's render: it drives in the view it learnt
+        cfg = cfg.model_copy(update={"supersample": checkpoint_supersample(model.metadata)})
     torch.set_num_threads(1)
     bar = None
     if cfg.progress:
@@ -288,6 +298,8 @@ def dagger(cfg: DaggerConfig) -> dict:
         "horizon_s": md.horizon_s,
         "label_times": "linspace(0, horizon_s, num_points)",
         "frame_rate_hz": float(md.extra.get("frame_rate_hz", 60.0)),
+        # the camera, as `label` writes it: training carries it into the checkpoint when every set agrees
+        **{k: float(v) for k, v in camera_metadata(CameraConfig(supersample=cfg.supersample)).items()},
         "split": {"by": "recording", "val_recordings": val, "val_names": [names[i] for i in val]},
         "counts": {"train": int(np.sum(~np.isin(rec, val))), "val": int(np.sum(np.isin(rec, val)))},
     }

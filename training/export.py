@@ -104,11 +104,14 @@ def export(
     speed_scale: float | None = None,
     steering: str | None = None,
     model_id: str | None = None,
+    supersample: int | None = None,
 ) -> dict:
     """``speed_scale`` sets the checkpoint's speed calibration (``ModelMetadata.speed_scale``) and ``steering``
     the steering law it was trained through (``ModelMetadata.steering``) in every file written, so the
     controller that follows this model's curves gets them with each prediction. ``model_id`` renames the
-    model (what the server reports) so that two checkpoints of one architecture tell themselves apart."""
+    model (what the server reports) so that two checkpoints of one architecture tell themselves apart.
+    ``supersample`` names how its training frames were rendered (``extra["camera_supersample"]``), so that
+    evaluation and DAgger render the view it learnt (a set of mixed renders carries none of its own)."""
     from inference_server.models.base import MAX_SPEED_SCALE
     from inference_server.models.registry import load_checkpoint
 
@@ -118,6 +121,8 @@ def export(
         raise UsageError(f"--speed-scale {speed_scale:g}: need 0 < K ≤ {MAX_SPEED_SCALE:g}")
     if model_id is not None and not MODEL_ID.fullmatch(model_id):
         raise UsageError(f"--model-id {model_id!r}: use letters, digits and . _ - (at most 64)")
+    if supersample is not None and not 1 <= supersample <= 4:
+        raise UsageError(f"--supersample {supersample}: need an integer from 1 to 4")
     model = load_checkpoint(checkpoint)  # CheckpointError (a UsageError) names a foreign file
     if speed_scale is not None:
         model.metadata = model.metadata.model_copy(update={"speed_scale": speed_scale})
@@ -127,6 +132,9 @@ def export(
         model.metadata = model.metadata.model_validate({**model.metadata.model_dump(), "steering": steering})
     if model_id is not None:
         model.metadata = model.metadata.model_copy(update={"model_id": model_id})
+    if supersample is not None:
+        extra = {**model.metadata.extra, "camera_supersample": supersample}
+        model.metadata = model.metadata.model_copy(update={"extra": extra})
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = checkpoint.stem
     result: dict = {
@@ -134,6 +142,7 @@ def export(
         "speed_scale": model.metadata.speed_scale,
         "steering": model.metadata.steering or "pursuit",
         "model_id": model.metadata.model_id,
+        "supersample": int(model.metadata.extra.get("camera_supersample", 1)),
         "files": {},
         "max_abs_error": {},
     }

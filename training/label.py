@@ -303,7 +303,7 @@ def label_recording(
     return out
 
 
-CAMERA_KEYS = ("camera_hfov_deg", "camera_pitch_deg", "camera_height_m")
+CAMERA_KEYS = ("camera_hfov_deg", "camera_pitch_deg", "camera_height_m", "camera_supersample")
 
 
 def shared_camera(metadata: list[dict]) -> dict[str, float]:

@@ -234,6 +234,16 @@ def test_closedloop_steers_by_the_checkpoints_steering_law_unless_given_one(tmp_
     assert TrajectoryPilot(plain, VehicleConfig(), ClosedLoopConfig(**base)).params.steering == "pursuit"
 
 
+def test_closedloop_renders_as_the_checkpoint_was_trained_unless_told(tmp_path):
+    cp = np.stack([np.arange(8) * 3.0, np.zeros(8)], axis=1)
+    extra = {"output_scale": SCALE, "camera_supersample": 3}
+    ckpt = tmp_path / "aa.pt"
+    save_checkpoint(ckpt, constant_model(default_metadata("bezier_no3d", hidden_size=16, extra=extra), cp))
+    base = dict(checkpoint=ckpt, max_seconds=0.2, out=tmp_path / "cl", progress=False)
+    assert evaluate_closedloop(ClosedLoopConfig(**base))["config"]["supersample"] == 3
+    assert evaluate_closedloop(ClosedLoopConfig(**base, supersample=1))["config"]["supersample"] == 1
+
+
 def test_closedloop_drives_in_the_look_it_is_given(tmp_path):
     """A model that reads the pixels drives otherwise in another look, and the same look twice alike."""
     torch.manual_seed(0)

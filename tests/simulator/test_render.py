@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from simulator.expert import ExpertDriver, drive
-from simulator.world import LookConfig, SimConfig, Simulator
+from simulator.world import CameraConfig, LookConfig, SimConfig, Simulator
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +78,35 @@ def test_ground_points_in_the_ego_frame_project_where_the_renderer_draws_them(si
     left, centre, right = (img[round(v), round(u)].astype(int) for u, v in uv)
     assert left.min() > 200 and right.min() > 200  # the white lines
     assert centre.max() < 110 and np.ptp(centre) < 15  # grey asphalt
+
+
+def test_supersampling_blends_what_is_thinner_than_a_pixel():
+    """``camera.supersample = 3`` is the 3× render averaged over each 3×3 block (a capture agent's area downscale):
+    the limit lines far ahead, a fraction of a pixel wide at the model's size, come out between asphalt and
+    white, where the plain render fills a whole pixel with white."""
+    views = {}
+    for k in (1, 3):
+        s = Simulator(SimConfig(track="builtin", camera=CameraConfig(supersample=k)), seed=0)
+        drive(s, ExpertDriver(s.track, s.config.vehicle), 600)
+        views[k] = (s, s.render(200, 66))
+    s, aa = views[3]
+    assert aa.shape == (66, 200, 3) and aa.dtype == np.uint8
+    big = s._renderer(600, 198).render(s.state).astype(float)
+    block_mean = big.reshape(66, 3, 200, 3, 3).mean(axis=(1, 3))
+    assert np.abs(aa - block_mean).max() <= 1.0  # area averaging, up to rounding
+    st, tr = s.state, s.track
+    f = st.forward[[0, 2]]
+    axes = np.stack([f, [f[1], -f[0]]], 1)
+    for ahead_m in (120.0, 200.0):
+        i = tr.centre.index(st.lap_distance + ahead_m)
+        ego = (np.stack([tr.left_limit[i], tr.right_limit[i]]) - st.xz) @ axes
+        for u, v in s.project_ground(ego, 200, 66)[0]:
+            r, c = round(v), round(u)
+            brightest = {
+                k: img[r - 1 : r + 2, c - 1 : c + 2].astype(int).mean(axis=2).max() for k, (_, img) in views.items()
+            }
+            assert brightest[1] > 225  # a whole white pixel
+            assert 100 < brightest[3] < 215  # blended: brighter than asphalt (≈ 71), darker than the line
 
 
 def test_the_projection_is_a_pinhole_over_the_ground(sim):

@@ -15,9 +15,11 @@ from training.train import TrainConfig, _metadata
 
 def test_camera_reaches_the_checkpoint_metadata(tmp_path: Path) -> None:
     cam = CameraConfig()
-    expected = {"camera_hfov_deg": cam.fov_deg, "camera_pitch_deg": cam.pitch_deg, "camera_height_m": cam.height_m}
+    expected = {"camera_hfov_deg": cam.fov_deg, "camera_pitch_deg": cam.pitch_deg, "camera_height_m": cam.height_m,
+                "camera_supersample": 2}  # fmt: skip
     rec = tmp_path / "rec"
-    out = collect(CollectConfig(out=rec, sessions=2, seconds=3.0, perturb_every_s=0, progress=False))
+    cfg = CollectConfig(out=rec, sessions=2, seconds=3.0, perturb_every_s=0, supersample=2, progress=False)
+    out = collect(cfg)
     manifest = label([Path(s["path"]) for s in out["sessions"]], tmp_path / "ds", progress=False)
     assert {k: manifest[k] for k in expected} == expected
     # two datasets of one camera trained together keep it
@@ -26,6 +28,9 @@ def test_camera_reaches_the_checkpoint_metadata(tmp_path: Path) -> None:
     assert {k: ds.manifest[k] for k in expected} == expected
     meta = _metadata(TrainConfig(model="bezier_no3d", data=[tmp_path / "ds"]), ds)
     assert {k: meta.extra[k] for k in expected} == expected
+    from evaluation.closedloop import checkpoint_supersample
+
+    assert checkpoint_supersample(meta) == 2  # evaluation and DAgger render as the data was rendered
     # and calibrate's torch-free reader finds them in a saved checkpoint, with nothing assumed
     from inference_server.models.base import save_checkpoint
     from inference_server.models.registry import build_model

@@ -157,10 +157,11 @@ def test_dagger_cli_writes_expert_paced_labels(tmp_path):
     r = run_cli(
         "dagger", str(SHIPPED), "--out", str(out), "--sessions", "1", "--val-sessions", "0", "--seconds", "0.5",
         "--speed-min", "1.0", "--label-speed", "expert", "--label-margin", "0.8", "--pursuit-origin", "0.05",
-        "--steering", "curvature", "--no-progress",
+        "--steering", "curvature", "--supersample", "2", "--no-progress",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["camera_supersample"] == 2.0 and manifest["camera_hfov_deg"] == 80.0  # as `label` writes it
     assert manifest["label_speed"] == "expert"
     assert manifest["label_margin_m"] == 0.8
     assert manifest["pursuit_origin_s"] == 0.05  # the recipe names the pilot's controller

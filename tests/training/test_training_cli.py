@@ -46,7 +46,8 @@ def test_pipeline_smoke(tmp_path):
     assert (ev / "paths.png").is_file() and (ev / "report.md").is_file()
     assert read_metadata(tr / "best.pt").speed_scale == 1.0  # trained: uncalibrated
     r = run("export", str(tr / "best.pt"), "--out", str(ex), "--format", "onnx", "torchscript", "--half",
-            "--speed-scale", "1.06", "--steering", "curvature", "--model-id", "ring-general")  # fmt: skip
+            "--speed-scale", "1.06", "--steering", "curvature", "--model-id", "ring-general",
+            "--supersample", "3")  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert (ex / "best.onnx").is_file() and (ex / "best.ts").is_file() and (ex / "best.half.pt").is_file()
     onnx_meta = json.loads((ex / "best.onnx.json").read_text())
@@ -56,6 +57,11 @@ def test_pipeline_smoke(tmp_path):
     assert json.loads(r.stdout)["steering"] == "curvature"
     assert onnx_meta["model_id"] == read_metadata(ex / "best.half.pt").model_id == "ring-general"
     assert json.loads(r.stdout)["model_id"] == "ring-general"
+    # the render it was trained on, where evaluate-closedloop and dagger read it
+    assert (
+        onnx_meta["extra"]["camera_supersample"] == read_metadata(ex / "best.half.pt").extra["camera_supersample"] == 3
+    )
+    assert json.loads(r.stdout)["supersample"] == 3
 
 
 @pytest.mark.parametrize(
@@ -68,6 +74,7 @@ def test_pipeline_smoke(tmp_path):
         (("export", "pyproject.toml", "--speed-scale", "3"), "--speed-scale 3: need 0 < K ≤ 2"),
         (("export", "pyproject.toml", "--model-id", "a b"), "--model-id 'a b': use letters, digits"),
         (("collect", "--size", "200by66"), "WIDTHxHEIGHT"),
+        (("collect", "--supersample", "8"), "argument --supersample: 8 is not an integer from 1 to 4"),
     ],
 )
 def test_clear_errors(args, message):
