@@ -109,6 +109,12 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _data_camera(ds: LabelledDataset) -> dict[str, float]:
+    """The camera every data set names (``camera_*``): where ``deepracing calibrate`` finds the view the model
+    learnt, and evaluation and DAgger how to render it (``camera_supersample``)."""
+    return {k: float(v) for k, v in ds.manifest.items() if k.startswith("camera_")}
+
+
 def _metadata(cfg: TrainConfig, ds: LabelledDataset) -> ModelMetadata:
     m = ds.manifest
     overrides: dict = {
@@ -137,7 +143,7 @@ def _metadata(cfg: TrainConfig, ds: LabelledDataset) -> ModelMetadata:
         extra["output_scale"] = float(max(1.0, round(float(np.abs(pos).mean()), 1)))
     if "frame_rate_hz" in m:
         extra["frame_rate_hz"] = float(m["frame_rate_hz"])
-    extra.update({k: float(v) for k, v in m.items() if k.startswith("camera_")})  # for deepracing calibrate
+    extra.update(_data_camera(ds))
     overrides["extra"] = extra
     # input normalisation: per-channel statistics of (a sample of) the training frames
     ends = ds.window_ends("train", 1)
@@ -319,6 +325,8 @@ def train(cfg: TrainConfig) -> dict:
         metadata = _warm_start_metadata(metadata, cfg.model, cfg.init).model_copy(update={"speed_scale": 1.0})
         if cfg.model_id:
             metadata = metadata.model_copy(update={"model_id": cfg.model_id})
+        # the weights learn the new data's view: its camera wins over the init's where the data names one
+        metadata = metadata.model_copy(update={"extra": {**metadata.extra, **_data_camera(ds)}})
         state_init = {k: (v.float() if v.is_floating_point() else v) for k, v in init["state_dict"].items()}
     else:
         metadata = _metadata(cfg, ds)

@@ -38,3 +38,13 @@ def test_camera_reaches_the_checkpoint_metadata(tmp_path: Path) -> None:
     save_checkpoint(tmp_path / "m.pt", build_model(meta))
     cam_read, notes = model_camera(read_checkpoint_metadata(tmp_path / "m.pt"))
     assert (cam_read.hfov_deg, cam_read.pitch_deg, cam_read.eye_height_m, notes) == (80.0, -2.0, 1.0, [])
+    # a fine-tune learns its new data's view: the data's camera wins over the init's
+    plain = meta.model_copy(update={"extra": {k: v for k, v in meta.extra.items() if k != "camera_supersample"}})
+    save_checkpoint(tmp_path / "plain.pt", build_model(plain))
+    from inference_server.models.base import read_metadata
+    from training.train import train
+
+    cfg = TrainConfig(model="bezier_no3d", data=[tmp_path / "ds"], out=tmp_path / "ft", init=tmp_path / "plain.pt",
+                      epochs=1, max_steps=2, batch_size=4, val_limit=4, progress=False)  # fmt: skip
+    train(cfg)
+    assert read_metadata(tmp_path / "ft" / "best.pt").extra["camera_supersample"] == 2
