@@ -153,7 +153,6 @@ def _drive(cfg: CircuitsConfig, track: str, name: str, lap_length_m: float) -> d
 
 
 def evaluate_circuits(cfg: CircuitsConfig) -> dict:
-    from evaluation.closedloop import checkpoint_supersample
     from inference_server.models.registry import load_checkpoint
     from simulator.track import load_track
 
@@ -167,7 +166,7 @@ def evaluate_circuits(cfg: CircuitsConfig) -> dict:
     if cfg.steering is None:  # the checkpoint's steering law, likewise
         cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
     if cfg.supersample is None:  # and its render
-        cfg = cfg.model_copy(update={"supersample": checkpoint_supersample(model.metadata)})
+        cfg = cfg.model_copy(update={"supersample": model.metadata.render_supersample})
     if len(set(cfg.tracks)) != len(cfg.tracks):
         raise UsageError(f"--tracks names a circuit twice: {' '.join(cfg.tracks)}")
     tracks = [load_track(t) for t in cfg.tracks]  # every bad name is reported before anything drives

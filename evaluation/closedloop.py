@@ -79,12 +79,6 @@ class ClosedLoopConfig(BaseModel):
     progress: bool = True
 
 
-def checkpoint_supersample(metadata) -> int:
-    """How the checkpoint's training frames were rendered (``camera_supersample``: ``export --supersample``,
-    or carried from its data), 1 when it names none: a model is driven and corrected in the view it learnt."""
-    return int(metadata.extra.get("camera_supersample", 1))
-
-
 class TrajectoryPilot:
     """Model output (ego frame at the frame's time) → (steer, throttle, brake) with the product
     controller's own law (``controller.pure_pursuit_control.control``: pure pursuit from the rear
@@ -200,7 +194,7 @@ def run_once(model, cfg: ClosedLoopConfig, run: int, bar=None) -> dict:
     md = model.metadata
     track = load_track(cfg.track)
     look = session_look(cfg.looks, cfg.seed + run if cfg.look_seed is None else cfg.look_seed)
-    camera = CameraConfig(supersample=cfg.supersample or checkpoint_supersample(md))
+    camera = CameraConfig(supersample=cfg.supersample or md.render_supersample)
     sim_cfg = SimConfig(track=cfg.track, frame_rate=cfg.sim_rate, look=look, camera=camera)
     sim = Simulator(sim_cfg, seed=cfg.seed + run, track=track)
     st = sim.reset()
@@ -277,7 +271,7 @@ def evaluate_closedloop(cfg: ClosedLoopConfig) -> dict:
     if cfg.steering is None:  # the checkpoint's steering law, recorded in the report by name
         cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
     if cfg.supersample is None:  # the checkpoint's render, recorded in the report as a number
-        cfg = cfg.model_copy(update={"supersample": checkpoint_supersample(model.metadata)})
+        cfg = cfg.model_copy(update={"supersample": model.metadata.render_supersample})
     bar = None
     if cfg.progress:
         from tqdm import tqdm

@@ -39,7 +39,7 @@ class StretchConfig(BaseModel):
 
 def _drive(model, cfg: StretchConfig, track, to_m: float, bar=None) -> tuple[list[dict], dict]:
     """The rows, and the frame where the end point was furthest off (its picture only with ``cfg.plots``)."""
-    from evaluation.closedloop import FeatureWindow, checkpoint_supersample
+    from evaluation.closedloop import FeatureWindow
     from evaluation.openloop import trajectory_errors
     from simulator.expert import ExpertDriver
     from simulator.looks import session_look
@@ -49,7 +49,7 @@ def _drive(model, cfg: StretchConfig, track, to_m: float, bar=None) -> tuple[lis
     md = model.metadata
     frame_rate = float(md.extra.get("frame_rate_hz", 60.0))
     look = session_look(cfg.looks, cfg.seed)
-    camera = CameraConfig(supersample=cfg.supersample or checkpoint_supersample(md))
+    camera = CameraConfig(supersample=cfg.supersample or md.render_supersample)
     sim_cfg = SimConfig(track=cfg.track, frame_rate=frame_rate, look=look, camera=camera)
     sim = Simulator(sim_cfg, seed=cfg.seed, track=track)
     driver = ExpertDriver(track, sim.config.vehicle)  # drives the car
@@ -150,7 +150,6 @@ def _plot(out: Path, rows: list[dict], title: str) -> str:
 def evaluate_stretch(cfg: StretchConfig) -> dict:
     import torch
 
-    from evaluation.closedloop import checkpoint_supersample
     from inference_server.models.registry import configuration_name, load_checkpoint
     from simulator.track import load_track
 
@@ -162,7 +161,7 @@ def evaluate_stretch(cfg: StretchConfig) -> dict:
     if model.metadata.output == "controls":
         raise UsageError(f"{cfg.checkpoint} predicts controls, not a path: evaluate-stretch compares paths")
     if cfg.supersample is None:  # the checkpoint's render, recorded in the report as a number
-        cfg = cfg.model_copy(update={"supersample": checkpoint_supersample(model.metadata)})
+        cfg = cfg.model_copy(update={"supersample": model.metadata.render_supersample})
     track = load_track(cfg.track)
     if cfg.from_m >= track.length:
         raise UsageError(f"--from {cfg.from_m:g}: the lap of {track.name} is {track.length:.0f} m")

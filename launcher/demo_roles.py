@@ -125,15 +125,27 @@ def steps_per_model_frame(path: Path, sim_rate_hz: float = 60.0) -> int:
 
 
 def model_screen_size(path: Path) -> str:
-    """``WxH`` of the model's input: the simulator renders at it natively, as training collection does.
+    """``WxH`` of the model's input: what the agent sends and the server accepts.
 
     The renderer keeps square pixels and a fixed horizontal field of view, so a 1280×720 screen shrunk
     to 200×66 is a different picture (taller vertical field of view, horizon elsewhere) from a native
-    200×66 render — the frames the model was trained on."""
+    200×66 render — the frames the model was trained on: the demo's screen is this size, or a whole
+    multiple of it (:func:`sim_screen_size`)."""
     from inference_server.models.base import read_metadata
 
     m = read_metadata(path)
     return f"{m.image_width}x{m.image_height}"
+
+
+def sim_screen_size(path: Path) -> str:
+    """``WxH`` of the simulator's screen in the demo: the model's input times the render it learnt
+    (``camera_supersample``, 1 for the shipped checkpoints), so that the agent's area downscale of the screen
+    makes the supersampled view it was trained on, as it would from the game's frame."""
+    from inference_server.models.base import read_metadata
+
+    m = read_metadata(path)
+    k = m.render_supersample
+    return f"{m.image_width * k}x{m.image_height * k}"
 
 
 def pick_checkpoint() -> tuple[Path, str]:
@@ -169,7 +181,7 @@ def build_roles(args, endpoint: str, instance: str, udp_port: int, log_dir: Path
         "--screen",
         instance,
         "--screen-size",
-        args.screen_size or model_screen_size(args.checkpoint),
+        args.screen_size or sim_screen_size(args.checkpoint),
         "--joystick",
         instance,
         "--udp",

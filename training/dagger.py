@@ -153,7 +153,7 @@ def expert_label(
 
 def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     """One session of model driving with expert labels; returns its arrays and summary."""
-    from evaluation.closedloop import ClosedLoopConfig, FeatureWindow, TrajectoryPilot, checkpoint_supersample
+    from evaluation.closedloop import ClosedLoopConfig, FeatureWindow, TrajectoryPilot
     from simulator.expert import ExpertConfig, ExpertDriver
     from simulator.looks import look_metadata
     from simulator.looks import session_look as draw_look
@@ -165,7 +165,7 @@ def dagger_session(model, cfg: DaggerConfig, index: int, bar=None) -> dict:
     track = load_track(cfg.track)
     look = draw_look(cfg.looks, var["sim_seed"], brightness=var["brightness"], colour_jitter=var["colour_jitter"])
     frame_rate = float(md.extra.get("frame_rate_hz", 60.0))
-    camera = CameraConfig(supersample=cfg.supersample or checkpoint_supersample(md))
+    camera = CameraConfig(supersample=cfg.supersample or md.render_supersample)
     sim_cfg = SimConfig(track=cfg.track, frame_rate=frame_rate, look=look, camera=camera)
     sim = Simulator(sim_cfg, seed=var["sim_seed"], track=track)
     expert_cfg = ExpertConfig(speed_scale=var["speed_scale"], line_margin_m=cfg.label_margin_m)
@@ -236,7 +236,6 @@ def dagger(cfg: DaggerConfig) -> dict:
 
     import torch
 
-    from evaluation.closedloop import checkpoint_supersample
     from inference_server.models.registry import load_checkpoint
     from protocol import bezier
     from simulator.world import CameraConfig
@@ -255,7 +254,7 @@ def dagger(cfg: DaggerConfig) -> dict:
     if cfg.steering is None:  # the pilot's own steering law, recorded in the manifest by name
         cfg = cfg.model_copy(update={"steering": model.metadata.steering or DEFAULT_STEERING})
     if cfg.supersample is None:  # the pilot's render: it drives in the view it learnt
-        cfg = cfg.model_copy(update={"supersample": checkpoint_supersample(model.metadata)})
+        cfg = cfg.model_copy(update={"supersample": model.metadata.render_supersample})
     torch.set_num_threads(1)
     bar = None
     if cfg.progress:

@@ -56,6 +56,12 @@ class ModelMetadata(BaseModel):
     extra: dict[str, float | int | str | bool] = Field(default_factory=dict)
     training: dict[str, float | int | str] = Field(default_factory=dict, description="recipe and provenance")
 
+    @property
+    def render_supersample(self) -> int:
+        """How the training frames were rendered (``extra["camera_supersample"]``: ``export --supersample``, or
+        carried from the data), 1 when none is named: the model is driven and corrected in the view it learnt."""
+        return int(self.extra.get("camera_supersample", 1))
+
 
 class DrivingModel(nn.Module):
     """Base class: subclasses implement ``encode_frames`` and ``head``."""

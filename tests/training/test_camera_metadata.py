@@ -28,9 +28,7 @@ def test_camera_reaches_the_checkpoint_metadata(tmp_path: Path) -> None:
     assert {k: ds.manifest[k] for k in expected} == expected
     meta = _metadata(TrainConfig(model="bezier_no3d", data=[tmp_path / "ds"]), ds)
     assert {k: meta.extra[k] for k in expected} == expected
-    from evaluation.closedloop import checkpoint_supersample
-
-    assert checkpoint_supersample(meta) == 2  # evaluation and DAgger render as the data was rendered
+    assert meta.render_supersample == 2  # evaluation and DAgger render as the data was rendered
     # and calibrate's torch-free reader finds them in a saved checkpoint, with nothing assumed
     from inference_server.models.base import save_checkpoint
     from inference_server.models.registry import build_model
@@ -48,3 +46,8 @@ def test_camera_reaches_the_checkpoint_metadata(tmp_path: Path) -> None:
                       epochs=1, max_steps=2, batch_size=4, val_limit=4, progress=False)  # fmt: skip
     train(cfg)
     assert read_metadata(tmp_path / "ft" / "best.pt").extra["camera_supersample"] == 2
+    # the demo's simulator draws its screen at that multiple of the model's size; the agent shrinks it
+    from launcher.demo_roles import model_screen_size, sim_screen_size
+
+    assert (model_screen_size(tmp_path / "m.pt"), sim_screen_size(tmp_path / "m.pt")) == ("200x66", "400x132")
+    assert sim_screen_size(tmp_path / "plain.pt") == "200x66"
