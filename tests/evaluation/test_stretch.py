@@ -50,6 +50,9 @@ def test_a_constant_curve_against_the_expert_on_the_start_straight(tmp_path):
     for colour in (MODEL_BGR, EXPERT_BGR):  # both paths are drawn, straight ahead: near the middle column
         cols = np.nonzero((np.abs(view - colour).sum(-1) < 40).any(0))[0]
         assert len(cols) and abs(np.median(cols) - w / 2) < w / 10
+    assert report["config"]["supersample"] == 1  # the checkpoint names no render: the plain one
+    aa = evaluate_stretch(cfg.model_copy(update={"supersample": 2, "plots": False, "out": tmp_path / "aa"}))
+    assert aa["config"]["supersample"] == 2 and aa["summary"]["frames"] == s["frames"]
 
 
 def test_the_shipped_model_reads_its_own_hairpin(tmp_path):
