@@ -60,13 +60,14 @@ def _checkpoint(path: Path | None) -> Path:
     return default_checkpoint()
 
 
-def training_view(cam, seed: int = 0):
-    """A frame of our simulator's built-in circuit through the training camera (as `deepracing collect` renders)."""
+def training_view(cam, seed: int = 0, supersample: int = 1):
+    """A frame of our simulator's built-in circuit through the training camera, rendered as the checkpoint's
+    data was (`deepracing collect --supersample`)."""
     from simulator.world import CameraConfig, SimConfig, Simulator
 
     camera = CameraConfig(
         fov_deg=cam.hfov_deg, pitch_deg=cam.pitch_deg, height_m=cam.eye_height_m or 1.0, width=cam.width,
-        height=cam.height,
+        height=cam.height, supersample=supersample,
     )  # fmt: skip
     sim = Simulator(SimConfig(camera=camera), seed=seed)
     sim.reset(progress=120.0)
@@ -110,7 +111,8 @@ def calibrate(args: argparse.Namespace) -> dict:
         view = cv2.cvtColor(cv2.resize(ref, (model.width, model.height), interpolation=cv2.INTER_AREA),
                             cv2.COLOR_BGR2RGB)  # fmt: skip
     else:
-        view = training_view(model)
+        # the metadata as a dict (torch-free), so not ModelMetadata.render_supersample
+        view = training_view(model, supersample=int((meta.get("extra") or {}).get("camera_supersample", 1)))
     lines = [
         f"checkpoint {ckpt.name}: hfov {model.hfov_deg:g} deg, pitch {model.pitch_deg:g} deg, "
         f"eye {model.eye_height_m:g} m",

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from capture_agent.calibrate import CROP_COLOUR, SIM_CAMERA, Camera, crop_for
+from capture_agent.calibrate import CROP_COLOUR, SIM_CAMERA, Camera, crop_for, model_camera
 from capture_agent.resize import FrameProcessor, Roi
 
 REPO = Path(__file__).resolve().parents[2]
@@ -209,3 +209,16 @@ def test_calibrate_runs_without_torch_or_posix_only_modules(tmp_path) -> None:
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["roi"] == "0,74,640,211" and (tmp_path / "c.png").is_file()
+
+
+def test_the_training_view_is_rendered_as_the_checkpoints_data_was() -> None:
+    """A supersampled checkpoint's training view is the area-downscaled render it learnt, not the plain one."""
+    from launcher.calibrate import training_view
+    from simulator.world import CameraConfig, SimConfig, Simulator
+
+    cam, _ = model_camera({"extra": {"camera_supersample": 3}})
+    view = training_view(cam, supersample=3)
+    sim = Simulator(SimConfig(camera=CameraConfig(width=200, height=66, supersample=3)), seed=0)
+    sim.reset(progress=120.0)
+    assert view.shape == (66, 200, 3) and np.array_equal(view, sim.render(200, 66))
+    assert not np.array_equal(view, training_view(cam))
